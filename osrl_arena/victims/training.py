@@ -1,0 +1,311 @@
+"""Training victims with stable-baselines3: DDPG, TD3, SAC and SA-DDPG, resumable.
+
+A run lives in one folder::
+
+    RUN/checkpoint/model.zip     the SB3 model, optimisers included (not committed: made again by resuming)
+    RUN/checkpoint/replay.pkl    the replay buffer (not committed: tens of MB)
+    RUN/best/model.zip           the model with the best periodic evaluation so far
+    RUN/progress.csv             one line per evaluation: timesteps, wall seconds, mean and std return
+    RUN/tb/                      TensorBoard logs
+
+Running the same command again resumes from ``RUN/checkpoint``. If the replay buffer is missing (a fresh
+clone where only the committed parts survive), training resumes from the model with an empty buffer, which
+SB3 refills for ``learning_starts`` steps before updating again.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import DDPG, SAC, TD3
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.noise import NormalActionNoise
+
+from osrl_arena.env.tasks import get_task
+
+ALGORITHMS = ("ddpg", "sa-ddpg", "td3", "sac")
+
+
+class SADDPG(DDPG):
+    """DDPG with the state-adversarial smoothness regulariser of SA-DDPG (Zhang et al. 2020, eq. 7).
+
+    The actor loss gains ``kappa * max_{||delta||_inf <= eps} ||pi(s + delta) - pi(s)||^2``, the inner max
+    solved by ``pgd_steps`` steps of projected signed-gradient ascent from a uniform random start. eps ramps
+    linearly from 0 to ``sa_eps`` over the first ``ramp_fraction`` of training, as SA-DDPG does.
+
+    Rather than copy SB3's training step, this wraps the two places where the regulariser enters: the
+    replay buffer's ``sample`` (to see the batch the actor is updated on) and the actor optimiser's
+    ``step`` (to add the regulariser's gradient to the actor's before the step).
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        sa_eps: float = 0.1,
+        kappa: float = 1.0,
+        pgd_steps: int = 5,
+        ramp_fraction: float = 0.5,
+        total_for_ramp: int = 1_000_000,
+        **kwargs: Any,
+    ) -> None:
+        if sa_eps <= 0:
+            raise ValueError(f"sa_eps must be > 0, got {sa_eps}")
+        if kappa < 0:
+            raise ValueError(f"kappa must be >= 0, got {kappa}")
+        self.sa_eps = float(sa_eps)
+        self.kappa = float(kappa)
+        self.pgd_steps = int(pgd_steps)
+        self.ramp_fraction = float(ramp_fraction)
+        self.total_for_ramp = int(total_for_ramp)
+        super().__init__(*args, **kwargs)
+
+    def current_eps(self) -> float:
+        ramp = max(1.0, self.ramp_fraction * self.total_for_ramp)
+        return self.sa_eps * min(1.0, self.num_timesteps / ramp)
+
+    def smoothness_loss(self, obs: th.Tensor) -> th.Tensor:
+        """kappa * mean over the batch of max_delta ||pi(s + delta) - pi(s)||^2 (PGD inner max)."""
+        eps = self.current_eps()
+        with th.no_grad():
+            clean = self.actor(obs)
+        delta = (th.rand_like(obs) * 2 - 1) * eps
+        step = 2.5 * eps / max(1, self.pgd_steps)
+        for _ in range(self.pgd_steps):
+            delta.requires_grad_(True)
+            dev = (self.actor(obs + delta) - clean).pow(2).sum()
+            (grad,) = th.autograd.grad(dev, delta)
+            delta = (delta.detach() + step * grad.sign()).clamp(-eps, eps)
+        return self.kappa * (self.actor(obs + delta.detach()) - self.actor(obs)).pow(2).sum(dim=1).mean()
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        buffer = self.replay_buffer
+        optimizer = self.actor.optimizer
+        original_sample, original_step = buffer.sample, optimizer.step
+        last: dict[str, th.Tensor] = {}
+
+        def sample(*args: Any, **kwargs: Any):
+            data = original_sample(*args, **kwargs)
+            last["obs"] = data.observations
+            return data
+
+        def step(*args: Any, **kwargs: Any):
+            if self.kappa > 0 and self.current_eps() > 0:
+                reg = self.smoothness_loss(last["obs"])
+                reg.backward()
+                self.logger.record_mean("train/sa_reg", reg.item())
+            return original_step(*args, **kwargs)
+
+        saved = {obj: obj.__dict__.get(name) for obj, name in ((buffer, "sample"), (optimizer, "step"))}
+        buffer.sample, optimizer.step = sample, step  # type: ignore[method-assign]
+        try:
+            super().train(gradient_steps, batch_size)
+        finally:
+            for obj, name in ((buffer, "sample"), (optimizer, "step")):
+                if saved[obj] is None:
+                    delattr(obj, name)  # back to the class method
+                else:
+                    setattr(obj, name, saved[obj])
+        self.logger.record("train/sa_eps", self.current_eps())
+
+
+@dataclass
+class VictimTrainConfig:
+    """What a victim training run needs; saved next to the run as ``config.json``."""
+
+    task: str
+    algo: str = "ddpg"
+    timesteps: int = 100_000
+    seed: int = 0
+    net_arch: list[int] = field(default_factory=lambda: [256, 256])
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    learning_starts: int = 10_000
+    action_noise: float = 0.1
+    buffer_size: int = 1_000_000
+    checkpoint_every: int = 20_000
+    eval_every: int = 10_000
+    eval_episodes: int = 5
+    torch_threads: int = 1
+    # SA-DDPG only.
+    sa_eps: float | None = None
+    kappa: float = 1.0
+    pgd_steps: int = 5
+
+    def __post_init__(self) -> None:
+        get_task(self.task)
+        if self.algo not in ALGORITHMS:
+            raise ValueError(f"algo must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}")
+        if self.timesteps <= 0:
+            raise ValueError(f"timesteps must be > 0, got {self.timesteps}")
+        if self.algo == "sa-ddpg" and self.sa_eps is None:
+            self.sa_eps = get_task(self.task).small_eps
+
+
+def _make_model(cfg: VictimTrainConfig, env: gym.Env, tb: str) -> Any:
+    n_act = env.action_space.shape[0]
+    common = dict(
+        policy="MlpPolicy",
+        env=env,
+        learning_rate=cfg.learning_rate,
+        buffer_size=min(cfg.buffer_size, cfg.timesteps),
+        learning_starts=cfg.learning_starts,
+        batch_size=cfg.batch_size,
+        policy_kwargs=dict(net_arch=list(cfg.net_arch)),
+        seed=cfg.seed,
+        tensorboard_log=tb,
+        verbose=0,
+        device="cpu",
+    )
+    noise = NormalActionNoise(np.zeros(n_act), cfg.action_noise * np.ones(n_act))
+    if cfg.algo == "ddpg":
+        return DDPG(action_noise=noise, **common)
+    if cfg.algo == "td3":
+        return TD3(action_noise=noise, **common)
+    if cfg.algo == "sac":
+        return SAC(**common)
+    return SADDPG(
+        action_noise=noise,
+        sa_eps=float(cfg.sa_eps),  # type: ignore[arg-type]
+        kappa=cfg.kappa,
+        pgd_steps=cfg.pgd_steps,
+        total_for_ramp=cfg.timesteps,
+        **common,
+    )
+
+
+def _load_model(cfg: VictimTrainConfig, path: Path, env: gym.Env) -> Any:
+    # Our own checkpoint, written by this function's caller: SB3's pickle-based load is acceptable here
+    # (untrusted artifacts go through osrl_arena.victims.load_victim, which never unpickles).
+    cls = {"ddpg": DDPG, "td3": TD3, "sac": SAC, "sa-ddpg": SADDPG}[cfg.algo]
+    return cls.load(path, env=env, device="cpu")
+
+
+def evaluate_policy_returns(model: Any, task: str, episodes: int, seed: int) -> np.ndarray:
+    """Deterministic returns of ``model`` over ``episodes`` episodes seeded ``seed, seed+1, ...``."""
+    env = gym.make(task)
+    returns = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done, total = False, 0.0
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return np.asarray(returns)
+
+
+class _Progress(BaseCallback):
+    def __init__(self, cfg: VictimTrainConfig, run: Path, start_wall: float) -> None:
+        super().__init__()
+        self.cfg, self.run, self.start_wall = cfg, run, start_wall
+        self.session_start = time.time()
+        self.session_steps0 = 0
+        self.best = -np.inf
+        best_file = run / "best" / "score.json"
+        if best_file.exists():
+            self.best = json.loads(best_file.read_text())["mean"]
+
+    def _on_training_start(self) -> None:
+        self.session_steps0 = self.num_timesteps
+
+    def _wall(self) -> float:
+        return self.start_wall + (time.time() - self.session_start)
+
+    def _on_step(self) -> bool:
+        t = self.num_timesteps
+        if t % self.cfg.checkpoint_every == 0:
+            self.save_checkpoint()
+        if t % self.cfg.eval_every == 0:
+            returns = evaluate_policy_returns(self.model, self.cfg.task, self.cfg.eval_episodes, seed=10_000)
+            rate = (t - self.session_steps0) / max(1e-9, time.time() - self.session_start)
+            eta = (self.cfg.timesteps - t) / max(rate, 1e-9)
+            with open(self.run / "progress.csv", "a", newline="") as fh:
+                csv.writer(fh).writerow([t, round(self._wall(), 1), round(returns.mean(), 2), round(returns.std(), 2)])
+            self.logger.record("eval/mean_return", returns.mean())
+            improved = returns.mean() > self.best
+            if improved:
+                self.best = float(returns.mean())
+                (self.run / "best").mkdir(exist_ok=True)
+                self.model.save(self.run / "best" / "model.zip")
+                (self.run / "best" / "score.json").write_text(
+                    json.dumps({"timesteps": t, "mean": self.best, "std": float(returns.std())})
+                )
+            print(
+                f"[{self.cfg.algo} {self.cfg.task} s{self.cfg.seed}] {t}/{self.cfg.timesteps} steps "
+                f"return {returns.mean():.1f} ± {returns.std():.1f}{' (best)' if improved else ''} "
+                f"| {rate:.0f} steps/s, ETA {eta / 60:.0f} min",
+                flush=True,
+            )
+        return True
+
+    def save_checkpoint(self) -> None:
+        ck = self.run / "checkpoint"
+        ck.mkdir(parents=True, exist_ok=True)
+        # Write to temporary names, then rename: a kill mid-save leaves the previous checkpoint intact.
+        self.model.save(ck / "model.tmp.zip")
+        self.model.save_replay_buffer(ck / "replay.tmp.pkl")
+        meta = {"timesteps": self.num_timesteps, "wall_s": self._wall()}
+        (ck / "meta.tmp.json").write_text(json.dumps(meta))
+        os.replace(ck / "model.tmp.zip", ck / "model.zip")
+        os.replace(ck / "replay.tmp.pkl", ck / "replay.pkl")
+        os.replace(ck / "meta.tmp.json", ck / "meta.json")
+
+
+def train_victim(cfg: VictimTrainConfig, run: Path) -> Path:
+    """Train (or resume) a victim in folder ``run``; return the path of the final model."""
+    th.set_num_threads(cfg.torch_threads)
+    run.mkdir(parents=True, exist_ok=True)
+    cfg_file = run / "config.json"
+    if cfg_file.exists():
+        saved = json.loads(cfg_file.read_text())
+        # A run may be extended (more timesteps) or checkpointed differently; anything else is another run.
+        free = ("timesteps", "checkpoint_every", "eval_every")
+        if {k: v for k, v in saved.items() if k not in free} != {
+            k: v for k, v in asdict(cfg).items() if k not in free
+        }:
+            raise ValueError(
+                f"{run} holds a run with another config ({saved}); use a new --run folder or delete it"
+            )
+    cfg_file.write_text(json.dumps(asdict(cfg), indent=1))
+    env = gym.make(cfg.task)
+    ck = run / "checkpoint"
+    start_wall = 0.0
+    if (ck / "model.zip").exists():
+        model = _load_model(cfg, ck / "model.zip", env)
+        meta = json.loads((ck / "meta.json").read_text())
+        start_wall = float(meta["wall_s"])
+        model.tensorboard_log = str(run / "tb")
+        if (ck / "replay.pkl").exists():
+            model.load_replay_buffer(ck / "replay.pkl")
+        else:
+            print(f"resuming {run} without its replay buffer: refilling it first", file=sys.stderr)
+            model.learning_starts = model.num_timesteps + cfg.learning_starts
+        if cfg.algo == "sa-ddpg":
+            model.total_for_ramp = cfg.timesteps
+        print(f"resuming {run} at {model.num_timesteps} steps", flush=True)
+    else:
+        model = _make_model(cfg, env, str(run / "tb"))
+    remaining = cfg.timesteps - model.num_timesteps
+    progress = _Progress(cfg, run, start_wall)
+    if remaining > 0:
+        model.learn(remaining, callback=progress, reset_num_timesteps=False, tb_log_name="run")
+        progress.save_checkpoint()
+    final = run / "final.zip"
+    model.save(final)
+    (run / "final.json").write_text(
+        json.dumps({"timesteps": model.num_timesteps, "wall_s": progress._wall()})
+    )
+    return final

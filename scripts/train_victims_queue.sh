@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# The victim training queue of the shipped policies. Each line resumes where it stopped, so running the
+# queue again continues it. Two queues, one per core: `bash scripts/train_victims_queue.sh A` and `... B`.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+T="python scripts/train_victim.py"
+case "${1:-A}" in
+A)
+  $T --task InvertedPendulum-v5 --algo ddpg --timesteps 40000 --learning-starts 1000 --eval-every 5000 --run runs/victims/ddpg-invertedpendulum-s0
+  $T --task InvertedPendulum-v5 --algo sa-ddpg --kappa 2.0 --timesteps 40000 --learning-starts 1000 --eval-every 5000 --run runs/victims/sa-ddpg-invertedpendulum-s0
+  $T --task Reacher-v5 --algo ddpg --timesteps 150000 --eval-every 10000 --eval-episodes 20 --run runs/victims/ddpg-reacher-s0
+  $T --task Reacher-v5 --algo sa-ddpg --timesteps 150000 --eval-every 10000 --eval-episodes 20 --run runs/victims/sa-ddpg-reacher-s0
+  $T --task Hopper-v5 --algo sa-ddpg --timesteps 1000000 --run runs/victims/sa-ddpg-hopper-s0
+  ;;
+B)
+  $T --task Hopper-v5 --algo ddpg --timesteps 1000000 --run runs/victims/ddpg-hopper-s0
+  ;;
+esac
