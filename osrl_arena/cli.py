@@ -1,0 +1,61 @@
+"""The ``osrl-arena`` command.
+
+Each area of the package registers its subcommands through a ``register(subparsers)`` function in its own
+``cli.py`` module (listed in ``_AREAS``), so this file only dispatches. A subcommand is a function
+``run(args) -> int``; user errors (:class:`osrl_arena.errors.ArenaError`, ``ValueError``) become one line on
+stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+_AREAS = (
+    "osrl_arena.env.cli",
+    "osrl_arena.victims.cli",
+    "osrl_arena.dynamics.cli",
+    "osrl_arena.attacks.cli",
+    "osrl_arena.tournament.cli",
+    "osrl_arena.leaderboard.cli",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="osrl-arena", description="Attacks on RL observations meet the shields against them.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module in _AREAS:
+        try:
+            area = importlib.import_module(module)
+        except ModuleNotFoundError as err:
+            if err.name == module:
+                continue  # area not built yet
+            raise
+        area.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    # One torch thread per process: on 2 cores, batch-1 MLP calls are slower with more (measured).
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("OSRL_ARENA_TORCH_THREADS", "1")))
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.run(args) or 0)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"osrl-arena {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"osrl-arena {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
