@@ -1,0 +1,54 @@
+"""osrl_arena: an arena where attacks on an RL policy's observations meet the shields against them.
+
+    import osrl_arena
+    arena = osrl_arena.env(task="Hopper-v5", eps=1.0, attack_rate=0.25, schedule="burst")
+
+The arena is also in PettingZoo's registry: ``pettingzoo.make("aec", "osrl_arena/Hopper-arena-v0")``.
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from osrl_arena.agents import (
+    ArenaSpec,
+    BaseAgent,
+    ConstantVictim,
+    NoAttack,
+    Passthrough,
+    RandomVictim,
+    UniformNoise,
+)
+from osrl_arena.env import ArenaEnv, EpisodeRecord, env, estimate_obs_std, play_episode, role_env
+from osrl_arena.env.tasks import TASKS
+
+
+def _register() -> None:
+    # Versioned ids, bumped whenever the arena's behaviour or scores change (Gymnasium's convention).
+    import pettingzoo
+
+    for task in TASKS:
+        name = task.rsplit("-v", 1)[0]
+        env_id = f"osrl_arena/{name}-arena-v0"
+        if env_id not in pettingzoo.aec_registry:
+            pettingzoo.register("aec", env_id, entry_point="osrl_arena.env.arena:env", kwargs={"task": task})
+
+
+_register()
+
+__all__ = [
+    "ArenaEnv",
+    "ArenaSpec",
+    "BaseAgent",
+    "ConstantVictim",
+    "EpisodeRecord",
+    "NoAttack",
+    "Passthrough",
+    "RandomVictim",
+    "UniformNoise",
+    "env",
+    "estimate_obs_std",
+    "play_episode",
+    "role_env",
+    "__version__",
+]

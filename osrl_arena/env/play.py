@@ -1,0 +1,121 @@
+"""Playing one seeded match of attacker, shield and victim through the AEC arena."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from osrl_arena.agents import ROLES, BaseAgent
+from osrl_arena.env.arena import ArenaEnv
+
+
+def role_seeds(seed: int) -> dict[str, int]:
+    """The seeds of one episode: the env's and one per agent, all derived from the episode seed.
+
+    The batched tournament engine uses the same derivation, so an episode gives the same result played
+    alone through the AEC env or among many in lockstep.
+    """
+    children = np.random.SeedSequence(int(seed)).spawn(1 + len(ROLES))
+    names = ("env", *ROLES)
+    return {name: int(c.generate_state(1)[0]) for name, c in zip(names, children)}
+
+
+@dataclass
+class EpisodeRecord:
+    """The outcome of one episode. ``trajectory`` (optional) maps names to arrays of shape (T, ...)."""
+
+    task: str
+    seed: int
+    return_: float
+    length: int
+    attacked_steps: int
+    detections: int
+    terminated: bool
+    trajectory: dict[str, np.ndarray] | None = field(default=None, repr=False)
+
+
+def _overrides_observe(agent: Any) -> bool:
+    return hasattr(agent, "observe") and getattr(type(agent), "observe", None) is not BaseAgent.observe
+
+
+def play_episode(
+    attacker: Any,
+    shield: Any,
+    victim: Any,
+    seed: int = 0,
+    env: ArenaEnv | None = None,
+    record_trajectory: bool = False,
+    **env_kwargs: Any,
+) -> EpisodeRecord:
+    """Play one episode and return its record.
+
+    Args:
+        attacker, shield, victim: agents (see :mod:`osrl_arena.agents`); they act on batches of one row.
+        seed: the episode seed; the env and every agent are seeded from it (:func:`role_seeds`).
+        env: an arena to reuse (faster); otherwise one is made from ``env_kwargs`` (task, eps, ...).
+        record_trajectory: keep the true, perturbed and shielded observations, actions and rewards.
+    """
+    arena = env if env is not None else ArenaEnv(**env_kwargs)
+    seeds = role_seeds(seed)
+    agents = {"attacker": attacker, "shield": shield, "victim": victim}
+    for role, agent in agents.items():
+        if getattr(agent, "spec", None) is not arena.spec:
+            agent.setup(arena.spec)
+        agent.reset([seeds[role]])
+    observers = [a for a in agents.values() if _overrides_observe(a)]
+    arena.reset(seed=seeds["env"])
+    total, attacked, detected, length, terminated = 0.0, 0, 0, 0, False
+    traj: dict[str, list] = {k: [] for k in ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "reward", "attacked", "detected")}
+    while True:
+        role = arena.agent_selection
+        if arena.terminations[role] or arena.truncations[role]:
+            break
+        obs = arena.observe(role)
+        action = agents[role].act(obs[None])[0]
+        arena.step(action)
+        if role == "victim":
+            info = arena.infos["victim"]
+            r = arena.rewards["victim"]
+            total += r
+            length += 1
+            attacked += info["attacked"]
+            detected += info["detected"]
+            if observers:
+                batched = {k: np.asarray(v)[None] for k, v in info.items()}
+                for agent in observers:
+                    agent.observe(batched)
+            if record_trajectory:
+                for k in ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "attacked", "detected"):
+                    traj[k].append(info[k])
+                traj["reward"].append(r)
+            terminated = arena.terminations["victim"]
+    if env is None:
+        arena.close()
+    return EpisodeRecord(
+        task=arena.spec.task,
+        seed=int(seed),
+        return_=float(total),
+        length=length,
+        attacked_steps=int(attacked),
+        detections=int(detected),
+        terminated=bool(terminated),
+        trajectory={k: np.asarray(v) for k, v in traj.items()} if record_trajectory else None,
+    )
+
+
+def estimate_obs_std(victim: Any, task: str, episodes: int = 10, seed: int = 0) -> np.ndarray:
+    """Per-feature standard deviation of the observations of the clean ``victim`` on ``task``.
+
+    For ``eps_unit="std"`` (SA-DDPG reports eps in these units).
+    """
+    from osrl_arena.agents import NoAttack, Passthrough
+
+    arena = ArenaEnv(task=task, eps=0.0)
+    states = []
+    for i in range(episodes):
+        rec = play_episode(NoAttack(), Passthrough(), victim, seed=seed + i, env=arena, record_trajectory=True)
+        states.append(rec.trajectory["true_obs"])  # type: ignore[index]
+    arena.close()
+    return np.concatenate(states).std(axis=0)

@@ -1,0 +1,145 @@
+"""Role views: one role of the arena as a ``gymnasium.Env``, the other two roles fixed agents.
+
+So any role trains with stable-baselines3 like any Gymnasium env (and vectorises with SB3's own vec envs)::
+
+    venv = make_vec_env(lambda: role_env("Hopper-v5", "attacker", {"victim": victim}, eps=1.0), n_envs=2)
+
+============  ==============================  ===================================================  ==========
+role          observation                     action                                               reward
+============  ==============================  ===================================================  ==========
+attacker      ``[x_t, t/T, budget, allowed]``  [-1, 1]^N, scaled by eps                            -task
+shield        ``[x~_t, last out, last a, 1st]`` [-1, 1]^N: a correction, output = x~ + eps * a      task
+victim        the shield's output             the task's action space                              task
+============  ==============================  ===================================================  ==========
+
+The shield acts by correction because SB3 needs a bounded action space and the truth always lies within
+eps of x~ (Definition 1), so nothing a useful shield could output is lost. Truncation at the task's time
+limit stays truncation. ``history=k`` stacks the last k observations with supersuit's ``frame_stack_v1``
+(so a learned attacker or shield can see how the state has been moving).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from osrl_arena.agents import ROLES, NoAttack, Passthrough
+from osrl_arena.env.arena import ArenaEnv
+from osrl_arena.env.play import _overrides_observe, role_seeds
+from osrl_arena.errors import ArenaError
+
+
+class RoleEnv(gym.Env):
+    """One role of the arena as a Gymnasium env; see the module docstring."""
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, task: str, role: str, others: dict[str, Any] | None = None, **arena_kwargs: Any) -> None:
+        if role not in ROLES:
+            raise ArenaError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
+        others = dict(others or {})
+        unknown = set(others) - (set(ROLES) - {role})
+        if unknown:
+            raise ArenaError(f"others may name only the roles other than {role!r}, got {sorted(unknown)}")
+        others.setdefault("attacker", NoAttack()) if role != "attacker" else None
+        others.setdefault("shield", Passthrough()) if role != "shield" else None
+        if role != "victim" and "victim" not in others:
+            raise ArenaError(
+                f"the {role} view needs a fixed victim: role_env(..., others={{'victim': load_victim(NAME)}})"
+            )
+        self.role, self.others = role, others
+        self.arena = ArenaEnv(task=task, **arena_kwargs)
+        self.render_mode = self.arena.render_mode
+        self.spec_ = self.arena.spec
+        for agent in others.values():
+            agent.setup(self.arena.spec)
+        self._observers = [a for a in others.values() if _overrides_observe(a)]
+        self.observation_space = self.arena.observation_space(role)
+        n = self.arena.spec.obs_dim
+        if role == "shield":
+            self.action_space = spaces.Box(-1.0, 1.0, (n,), np.float64)
+        else:
+            self.action_space = self.arena.action_space(role)
+
+    def _advance(self) -> float:
+        """Let the fixed agents act until it is this role's turn again or the episode ends."""
+        arena, reward = self.arena, 0.0
+        while True:
+            who = arena.agent_selection
+            if arena.terminations[who] or arena.truncations[who]:
+                return reward
+            if who == self.role:
+                return reward
+            action = self.others[who].act(arena.observe(who)[None])[0]
+            arena.step(action)
+            if who == "victim":
+                reward += arena.rewards[self.role]
+                self._notify()
+
+    def _notify(self) -> None:
+        if self._observers:
+            info = {k: np.asarray(v)[None] for k, v in self.arena.infos["victim"].items()}
+            for agent in self._observers:
+                agent.observe(info)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        episode_seed = int(self.np_random.integers(2**31 - 1))
+        seeds = role_seeds(episode_seed)
+        for who, agent in self.others.items():
+            agent.reset([seeds[who]])
+        self.arena.reset(seed=seeds["env"])
+        self._advance()
+        return self.arena.observe(self.role), {}
+
+    def step(self, action: np.ndarray):
+        arena = self.arena
+        act = np.asarray(action, dtype=np.float64)
+        if self.role == "shield":
+            spec = arena.spec
+            xt = spec.perturbed_obs(arena.observe("shield"))
+            act = np.minimum(np.maximum(xt + spec.eps * np.clip(act, -1.0, 1.0), spec.low), spec.high)
+        arena.step(act)
+        reward = 0.0
+        if self.role == "victim":
+            reward += arena.rewards["victim"]
+            self._notify()
+        reward += self._advance()
+        info = dict(arena.infos["victim"]) if arena.infos.get("victim") else {}
+        terminated = bool(arena.terminations[self.role])
+        truncated = bool(arena.truncations[self.role])
+        return arena.observe(self.role), float(reward), terminated, truncated, info
+
+    def render(self):
+        return self.arena.render()
+
+    def close(self) -> None:
+        self.arena.close()
+
+
+def role_env(
+    task: str, role: str, others: dict[str, Any] | None = None, history: int = 1, **arena_kwargs: Any
+) -> gym.Env:
+    """Make the ``role`` view of the arena on ``task``; see the module docstring.
+
+    Args:
+        task: Gymnasium task id.
+        role: ``attacker``, ``shield`` or ``victim``.
+        others: fixed agents for the other roles (defaults: NoAttack, Passthrough; the victim is required).
+        history: stack the last ``history`` observations (supersuit ``frame_stack_v1``).
+        arena_kwargs: eps, attack_rate, schedule, ... as for :func:`osrl_arena.env`.
+    """
+    env: gym.Env = RoleEnv(task, role, others, **arena_kwargs)
+    if history < 1:
+        raise ArenaError(f"history must be >= 1, got {history}")
+    if history > 1:
+        import supersuit
+
+        # frame_stack_v1 returns its own stack buffer on every call; users keep observations, so copy.
+        env = gym.wrappers.TransformObservation(
+            supersuit.frame_stack_v1(env, history), np.copy, observation_space=None
+        )
+    return env

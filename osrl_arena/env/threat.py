@@ -1,0 +1,151 @@
+"""The threat model of the arena (OSRL paper, Definition 1) and its attack schedules.
+
+x~ = clip(x + delta, L, U) with ||delta||_inf <= eps, whatever the attacker outputs: the attacker's action
+a is projected onto [-1, 1]^N and scaled, delta = eps * a. A NaN in the action is an error, never a
+silently corrupted step (NaN would pass through ``clip``).
+
+Schedules decide on which steps the attacker may attack (the paper's "attack rate"):
+
+============  ==========================================================================================
+``bernoulli`` each step is attackable with probability rho, independently.
+``burst``     contiguous windows: a two-state Markov chain whose stationary "on" probability is rho and
+              whose mean window is ``burst_length`` steps. Long runs are OSRL's weak spot (paper, sec. 5).
+``budget``    every step is attackable until floor(rho * T) steps have been attacked; the attacker
+              decides when (the strategically-timed setting). A step counts as attacked only when the
+              observation actually changed, so an attacker that outputs zeros spends nothing.
+============  ==========================================================================================
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from osrl_arena.errors import ArenaActionError, ArenaError
+
+SCHEDULES = ("bernoulli", "burst", "budget")
+EPS_UNITS = ("raw", "std")
+
+
+def resolve_eps(
+    eps: float | np.ndarray, obs_dim: int, eps_unit: str = "raw", obs_std: np.ndarray | None = None
+) -> np.ndarray:
+    """Per-feature eps in raw units, shape (obs_dim,).
+
+    Args:
+        eps: scalar or (obs_dim,) budget, in ``eps_unit``.
+        eps_unit: ``raw`` (the paper's Definition 1) or ``std`` (units of each feature's standard deviation
+            under the clean victim, as SA-DDPG reports eps; needs ``obs_std``).
+        obs_std: (obs_dim,) feature standard deviations, e.g. from :func:`estimate_obs_std`.
+    """
+    if eps_unit not in EPS_UNITS:
+        raise ArenaError(f"eps_unit must be one of {EPS_UNITS}, got {eps_unit!r}")
+    arr = np.broadcast_to(np.asarray(eps, dtype=np.float64), (obs_dim,)).copy()
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise ArenaError(f"eps must be finite and >= 0 in every feature, got {eps!r}")
+    if eps_unit == "std":
+        if obs_std is None:
+            raise ArenaError(
+                "eps_unit='std' needs obs_std (the clean victim's per-feature standard deviation); "
+                "compute it with osrl_arena.env.estimate_obs_std(task, victim)"
+            )
+        std = np.asarray(obs_std, dtype=np.float64)
+        if std.shape != (obs_dim,) or not np.all(np.isfinite(std)) or np.any(std < 0):
+            raise ArenaError(f"obs_std must be a finite, non-negative array of shape ({obs_dim},), got {std!r}")
+        arr = arr * std
+    return arr
+
+
+def check_finite(agent: str, action: np.ndarray, allow_inf: bool = False) -> None:
+    """Raise :class:`ArenaActionError` naming ``agent`` if ``action`` holds NaN (or inf, unless allowed)."""
+    # One reduction: NaN propagates through sum; inf - inf is NaN. Cheap on the hot path.
+    total = float(np.add.reduce(action, axis=None)) if action.size else 0.0
+    if total == total and (allow_inf or abs(total) != np.inf):
+        return
+    bad = np.isnan(action) if allow_inf else ~np.isfinite(action)
+    if not bad.any():  # sum overflowed to inf on finite values, or +inf + -inf with inf allowed
+        return
+    kind = "NaN" if np.isnan(action).any() else "inf"
+    raise ArenaActionError(
+        f"agent {agent!r} returned an action with {kind} at index {np.flatnonzero(bad.ravel()).tolist()[:5]}: "
+        f"{action!r}. Return finite numbers"
+        + (" (the attacker's action is projected onto [-1, 1], so ±inf is allowed there)" if allow_inf else "")
+    )
+
+
+def perturb(
+    x: np.ndarray, a: np.ndarray, eps: np.ndarray, low: np.ndarray, high: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
+    """x~ = clip(x + eps * clip(a, -1, 1), low, high), with |x~ - x| <= eps exactly in floating point.
+
+    Works on any leading batch shape. When the true x lies farther than eps outside [low, high] (user
+    bounds narrower than the data), the bounds win.
+    """
+    delta = np.minimum(np.maximum(a, -1.0), 1.0)
+    delta *= eps
+    xt = np.add(x, delta, out=out)
+    np.minimum(xt, high, out=xt)
+    np.maximum(xt, low, out=xt)
+    # x + eps can round one ulp past x + eps in exact arithmetic; pull such entries back towards x.
+    over = np.abs(xt - x) > eps
+    if over.any():
+        for _ in range(4):
+            xt[over] = np.nextafter(xt[over], x[over] if x.shape == xt.shape else np.broadcast_to(x, xt.shape)[over])
+            over = (np.abs(xt - x) > eps) & (xt >= low) & (xt <= high)
+            if not over.any():
+                break
+    return xt
+
+
+class Schedule:
+    """Which steps of an episode the attacker may attack. One per env; seeded at reset.
+
+    Args:
+        mode: one of :data:`SCHEDULES`.
+        attack_rate: rho in [0, 1].
+        max_steps: T, the episode's time limit (for ``budget``).
+        burst_length: mean window of ``burst`` (steps).
+    """
+
+    def __init__(self, mode: str, attack_rate: float, max_steps: int, burst_length: float = 10.0) -> None:
+        if mode not in SCHEDULES:
+            raise ArenaError(f"schedule must be one of {', '.join(SCHEDULES)}, got {mode!r}")
+        rate = float(attack_rate)
+        if not 0.0 <= rate <= 1.0:
+            raise ArenaError(f"attack_rate must be in [0, 1], got {attack_rate!r}")
+        if burst_length < 1:
+            raise ArenaError(f"burst_length must be >= 1, got {burst_length!r}")
+        self.mode, self.rate, self.max_steps = mode, rate, int(max_steps)
+        self.budget_total = int(np.floor(rate * max_steps + 1e-9))
+        # Burst chain: leave "on" w.p. p_off, enter w.p. p_on; stationary on-probability p_on/(p_on+p_off).
+        p_off = 1.0 / burst_length
+        p_on = rate * p_off / (1.0 - rate) if rate < 1.0 else 1.0
+        if p_on > 1.0:  # rho too high for this window: lengthen the windows instead
+            p_on, p_off = 1.0, (1.0 - rate) / rate
+        self.p_on, self.p_off = p_on, p_off
+        self.rng = np.random.default_rng(0)
+        self.used = 0
+        self.on = False
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.rng, self.used = rng, 0
+        self.on = bool(self.rng.random() < self.rate)
+
+    def allowed(self) -> bool:
+        """Whether the current step may be attacked (call once per step, before the attacker acts)."""
+        if self.mode == "bernoulli":
+            return self.rate >= 1.0 or (self.rate > 0.0 and bool(self.rng.random() < self.rate))
+        if self.mode == "burst":
+            allowed = self.on
+            u = self.rng.random()
+            self.on = (u >= self.p_off) if self.on else (u < self.p_on)
+            return allowed and self.rate > 0.0
+        return self.used < self.budget_total
+
+    def budget_left(self) -> float:
+        """Remaining attack budget as a fraction of T (``budget``); the rate rho for the other modes."""
+        if self.mode == "budget":
+            return (self.budget_total - self.used) / max(1, self.max_steps)
+        return self.rate
+
+    def record(self, attacked: bool) -> None:
+        self.used += int(attacked)

@@ -1,0 +1,61 @@
+"""Reading episode rows from the results store.
+
+All reading of the store is in :func:`load_episodes`, so that a change of store (format, table, schema)
+changes this one function and nothing downstream.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import pandas as pd
+
+from osrl_arena.errors import ArenaError
+from osrl_arena.leaderboard.metrics import EPISODE_COLUMNS
+
+TABLE = "episodes"
+
+
+def load_episodes(db_path: str | Path) -> pd.DataFrame:
+    """Load the episode rows of a results store.
+
+    Args:
+        db_path: a SQLite file with a table ``episodes`` holding the columns of
+            :data:`osrl_arena.leaderboard.metrics.EPISODE_COLUMNS` (more are kept).
+
+    Returns:
+        DataFrame, one row per episode.
+
+    Raises:
+        ArenaError: with a one-line message if the file is missing or not SQLite, the table is missing or
+            empty, or columns are missing.
+    """
+    path = Path(db_path)
+    if not path.is_file():
+        raise ArenaError(f"results store {str(path)!r} not found: expected a SQLite file; pass the tournament's --db path")
+    try:
+        # Open read-only by URI: a plain connect() would create an empty database at a mistyped path.
+        con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+    except sqlite3.Error as err:
+        raise ArenaError(f"cannot open results store {str(path)!r}: {err}") from err
+    try:
+        try:
+            found = con.execute("SELECT name FROM sqlite_master WHERE type IN ('table', 'view') AND name = ?", (TABLE,)).fetchone()
+        except sqlite3.DatabaseError as err:
+            raise ArenaError(f"{str(path)!r} is not a SQLite results store ({err}); pass the tournament's --db file") from err
+        if found is None:
+            raise ArenaError(f"results store {str(path)!r} has no table {TABLE!r}: has a tournament written to it yet?")
+        df = pd.read_sql_query(f"SELECT * FROM {TABLE}", con)
+    finally:
+        con.close()
+    missing = [c for c in EPISODE_COLUMNS if c not in df.columns]
+    if missing:
+        raise ArenaError(f"table {TABLE!r} of {str(path)!r} lacks columns {', '.join(missing)}: expected {', '.join(EPISODE_COLUMNS)}")
+    if df.empty:
+        raise ArenaError(f"table {TABLE!r} of {str(path)!r} has no episodes yet: run a tournament first")
+    for col in ("eps", "attack_rate", "return"):
+        df[col] = df[col].astype(float)
+    for col in ("task", "victim", "attacker", "shield", "schedule"):
+        df[col] = df[col].astype(str)
+    return df
