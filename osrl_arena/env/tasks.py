@@ -9,6 +9,8 @@ from __future__ import annotations
 import difflib
 from dataclasses import dataclass
 
+from osrl_arena.errors import ArenaError
+
 
 @dataclass(frozen=True)
 class TaskSpec:
@@ -56,12 +58,12 @@ TASKS: dict[str, TaskSpec] = {
 
 
 def get_task(task: str) -> TaskSpec:
-    """Return the spec of ``task``, or raise ``ValueError`` with the closest known ids."""
+    """Return the spec of ``task``, or raise ``ArenaError`` with the closest known ids."""
     try:
         return TASKS[task]
     except KeyError:
         close = difflib.get_close_matches(task, list(TASKS), n=3)
         hint = f" Did you mean {', '.join(close)}?" if close else ""
-        raise ValueError(
+        raise ArenaError(
             f"unknown task {task!r}: expected one of {', '.join(TASKS)}.{hint}"
         ) from None

@@ -417,6 +417,7 @@ def openskill_ratings(
     threshold: float = 0.5,
     value: str = "norm_return",
     model=None,
+    by: Literal["shield", "defender"] = "shield",
 ) -> pd.DataFrame:
     """An openskill ladder where every attack episode is a match between its attacker and its shield.
 
@@ -433,9 +434,10 @@ def openskill_ratings(
         rng: seed or ``numpy.random.Generator`` for the order of the matches.
         threshold: the ``value`` above which the shield wins.
         model: an openskill model instance; default ``PlackettLuce()``.
+        by: the attackers' opponents are shields (victims pooled) or ``victim+shield`` defenders.
 
     Returns:
-        DataFrame (n_players, 7): ``player, role ("attacker"/"shield"), mu, sigma, ordinal (mu - 3 sigma),
+        DataFrame (n_players, 7): ``player, role ("attacker", or by), mu, sigma, ordinal (mu - 3 sigma),
         matches, wins``, sorted by ordinal, best first; indexed 1..n_players (the rank).
     """
     from openskill.models import PlackettLuce
@@ -446,14 +448,16 @@ def openskill_ratings(
     games = games.sort_values(keys, kind="stable")
     order = np.random.default_rng(rng).permutation(len(games))
     attackers = games["attacker"].astype(str).to_numpy()[order]
-    shields = games["shield"].astype(str).to_numpy()[order]
+    if by not in ("shield", "defender"):
+        raise ArenaError(f"by must be 'shield' or 'defender', got {by!r}")
+    shields = (games["shield"].astype(str) if by == "shield" else defender_labels(games)).to_numpy()[order]
     shield_wins = (games[value].to_numpy(dtype=float) > threshold)[order]
 
     model = model or PlackettLuce()
     ratings: dict[tuple[str, str], object] = {}
     tally: dict[tuple[str, str], list[int]] = {}
     for att, sh, won in zip(attackers, shields, shield_wins):
-        ka, ks = ("attacker", att), ("shield", sh)
+        ka, ks = ("attacker", att), (by, sh)
         for k in (ka, ks):
             if k not in ratings:
                 ratings[k] = model.rating(name=f"{k[0]}:{k[1]}")

@@ -1,0 +1,324 @@
+"""Leaderboard tables: built once from episode rows, rendered as text (here), Markdown and HTML (report).
+
+:func:`build_leaderboard` computes everything (matrices, intervals, rankings, game, ladder);
+:func:`leaderboard_tables` turns it into :class:`Table` objects of formatted cells, which every renderer
+shares, so the terminal, the Markdown and the HTML show the same numbers.
+"""
+
+from __future__ import annotations
+
+import re
+import textwrap
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import pandas as pd
+
+from osrl_arena.errors import ArenaError
+from osrl_arena.leaderboard import metrics as M
+
+WIDTH = 100
+LADDER_LABEL = "mixes attackers and shields on one scale"
+
+
+@dataclass(frozen=True)
+class Game:
+    """The solved zero-sum game of one (task, eps); ``dropped`` attackers lacked some pairing."""
+
+    value: float
+    attacker_mix: pd.Series
+    shield_mix: pd.Series
+    dropped: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Section:
+    """Everything shown for one (task, eps)."""
+
+    task: str
+    eps: float
+    by: str  # "shield" or "defender"
+    value: str  # "norm_return", or "return" where nothing could be normalised
+    matrix: pd.DataFrame  # (n_attackers, n_shields) means
+    intervals: pd.DataFrame  # one row per cell: row, col, n, mean, mean_lo, mean_hi, iqm, iqm_lo, iqm_hi
+    worst: pd.DataFrame  # metrics.worst_case
+    game: Game | None
+    damage: pd.DataFrame  # metrics.attacker_damage
+    notes: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Leaderboard:
+    sections: tuple[Section, ...]
+    ladder: pd.DataFrame  # metrics.openskill_ratings
+    conf: float
+    reps: int
+    method: str
+    notes: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Table:
+    """A titled table of formatted cells; the first column is a label, the rest numbers or names."""
+
+    title: str
+    header: tuple[str, ...]
+    rows: tuple[tuple[str, ...], ...]
+
+
+def _num(x: float) -> str:
+    if x is None or not np.isfinite(x):
+        return "-"
+    return f"{x:.2f}" if abs(x) < 100 else f"{x:.0f}"
+
+
+def _ci(lo: float, hi: float) -> str:
+    return f"[{_num(lo)}, {_num(hi)}]"
+
+
+def _eps(e: float) -> str:
+    return f"{e:g}"
+
+
+def _list(values) -> str:
+    vals = sorted(set(values))
+    return ", ".join(_eps(v) if isinstance(v, (float, np.floating)) else str(v) for v in vals)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Building
+
+
+def build_leaderboard(
+    df: pd.DataFrame,
+    task: str | None = None,
+    *,
+    by: Literal["auto", "shield", "defender"] = "auto",
+    rng: M.SeedLike = 0,
+    reps: int = 2000,
+    conf: float = 0.95,
+    method: Literal["percentile", "BCa", "basic"] = "percentile",
+) -> Leaderboard:
+    """Compute the leaderboard of episode rows, one :class:`Section` per (task, eps).
+
+    Args:
+        df: episode rows (``norm_return`` computed if absent).
+        task: only this task; default all.
+        by: matrix columns; ``"auto"`` uses shields where a task has one victim and ``victim+shield``
+            defenders where it has several (so different victims are never averaged silently).
+        rng: seed or Generator for the bootstrap and the ladder's match order.
+        reps, conf, method: bootstrap settings (see :func:`metrics.interval_estimates`).
+    """
+    if df.empty:
+        raise ArenaError("no episode rows to rank: run a tournament first")
+    if "norm_return" not in df.columns:
+        df = M.normalised_returns(df)
+    if task is not None:
+        tasks = sorted(set(df["task"]))
+        if task not in tasks:
+            raise ArenaError(f"task {task!r} has no episodes in this store: it has {', '.join(tasks)}")
+        df = df[df["task"] == task]
+    gen = np.random.default_rng(rng)
+    notes = []
+    raw = df.loc[~df["normalised"], ["task", "victim"]].drop_duplicates()
+    if not raw.empty:
+        pairs = ", ".join(f"{t}/{v}" for t, v in raw.itertuples(index=False))
+        notes.append(f"RAW returns (no clean passthrough episodes to normalise by) for {pairs}.")
+    sections = []
+    attacked = df[~M.no_attack_mask(df)]
+    for (t, e), rows in attacked.groupby(["task", "eps"], sort=True):
+        tb = by
+        if by == "auto":
+            tb = "shield" if df.loc[df["task"] == t, "victim"].nunique() == 1 else "defender"
+        sections.append(_section(df, str(t), float(e), tb, rows, gen, reps, conf, method))
+    if not sections:
+        raise ArenaError("no attack episodes to rank (only attacker 'none' or attack_rate 0): run attacks first")
+    ladder_by = by
+    if by == "auto":
+        ladder_by = "shield" if df.groupby("task")["victim"].nunique().max() == 1 else "defender"
+    ladder = M.openskill_ratings(df, rng=gen, by=ladder_by)
+    return Leaderboard(tuple(sections), ladder, conf, reps, method, tuple(notes))
+
+
+def _section(df, task, eps, by, attacked, gen, reps, conf, method) -> Section:
+    value = "norm_return"
+    cells = M.cell_rows(df, task, eps, by=by)
+    A = M.matrix(df, task, eps, value=value, by=by)
+    stats_rows = []
+    for (r, c), grp in cells.groupby(["row", "col"], sort=False):
+        est = M.interval_estimates(grp[value].to_numpy(), gen, reps=reps, conf=conf, method=method)
+        stats_rows.append((r, c, len(grp), *est["mean"], *est["iqm"]))
+    iv = pd.DataFrame(stats_rows, columns=["row", "col", "n", "mean", "mean_lo", "mean_hi", "iqm", "iqm_lo", "iqm_hi"])
+    order = {a: i for i, a in enumerate(A.index)}, {s: i for i, s in enumerate(A.columns)}
+    iv = iv.sort_values(["row", "col"], key=lambda s: s.map(order[0] if s.name == "row" else order[1])).reset_index(drop=True)
+
+    complete = A.dropna(axis=0, how="any")
+    game = None
+    if not complete.empty:
+        v, x, y = M.solve_zero_sum(complete)
+        game = Game(v, x, y, tuple(a for a in A.index if a not in complete.index))
+
+    notes = [
+        ("Columns are defenders, victim+shield ('ddpg' = ddpg with no shield). Pooled over"
+         if by == "defender" else f"Pooled over victims {_list(cells['victim'])};")
+        + f" attack rates {_list(attacked['attack_rate'])}; schedules {_list(attacked['schedule'])}; "
+        "every episode weighs the same.",
+        "Value: normalised return, 1 = the unattacked victim without a shield. Row 'none' = the no-attack "
+        "episodes (any eps): an attacker may always choose not to attack.",
+    ]
+    if not cells["normalised"].all():
+        notes.append("Some cells hold RAW returns (no clean episodes to normalise by); compare them with care.")
+    if game is not None and game.dropped:
+        notes.append(f"Game leaves out attackers that did not meet every column: {', '.join(game.dropped)}.")
+    return Section(task, eps, by, value, A, iv, M.worst_case(A), game, M.attacker_damage(A), tuple(notes))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Tables
+
+
+def section_tables(s: Section, conf: float = 0.95, reps: int = 2000, method: str = "percentile") -> list[Table]:
+    """The formatted tables of one section: matrix, intervals, shields, game, attackers."""
+    pct = f"{conf:.0%}"
+    col_name = s.by
+    tables = [
+        Table(
+            "Mean normalised return, attacker x " + col_name,
+            (f"attacker \\ {col_name}", *map(str, s.matrix.columns)),
+            tuple((str(a), *(_num(v) for v in row)) for a, row in zip(s.matrix.index, s.matrix.to_numpy())),
+        ),
+        Table(
+            f"Per cell: mean and IQM with {pct} CIs ({method} bootstrap, {reps} resamples)",
+            ("attacker", col_name, "n", "mean", f"{pct} CI", "IQM", f"{pct} CI"),
+            tuple(
+                (str(r.row), str(r.col), str(r.n), _num(r.mean), _ci(r.mean_lo, r.mean_hi), _num(r.iqm), _ci(r.iqm_lo, r.iqm_hi))
+                for r in s.intervals.itertuples(index=False)
+            ),
+        ),
+    ]
+    mix = s.game.shield_mix if s.game is not None else pd.Series(dtype=float)
+    tables.append(
+        Table(
+            f"{col_name.capitalize()}s ranked by worst case (lowest mean over attackers)",
+            ("rank", col_name, "worst", "worst attacker", "attackers", "eq. weight"),
+            tuple(
+                (str(i), str(name), _num(r.worst), r.attacker, str(r.attackers), _num(mix.get(name, np.nan)))
+                for i, (name, r) in enumerate(s.worst.iterrows(), 1)
+            ),
+        )
+    )
+    if s.game is not None:
+        g = s.game
+        rows = [("shield" if col_name == "shield" else "defender", str(k), _num(w)) for k, w in g.shield_mix.sort_values(ascending=False, kind="stable").items()]
+        rows += [("attacker", str(k), _num(w)) for k, w in g.attacker_mix.sort_values(ascending=False, kind="stable").items()]
+        tables.append(
+            Table(
+                f"Zero-sum game, exact LP: value {_num(g.value)} ({col_name} maximises, attacker minimises the "
+                "mean normalised return); equilibrium mixtures, ranked by weight",
+                ("side", "strategy", "weight"),
+                tuple(rows),
+            )
+        )
+    tables.append(
+        Table(
+            f"Attackers ranked by damage (mean of 1 - normalised return over {col_name}s)",
+            ("rank", "attacker", "damage", f"{col_name}s"),
+            tuple((str(i), str(a), _num(r.damage), str(int(r.shields))) for i, (a, r) in enumerate(s.damage.iterrows(), 1)),
+        )
+    )
+    return tables
+
+
+def ladder_table(ladder: pd.DataFrame) -> Table:
+    return Table(
+        f"OpenSkill ladder (Plackett-Luce), {LADDER_LABEL}: each attack episode is a match, the shield wins "
+        "if its normalised return > 0.5; ordinal = mu - 3 sigma",
+        ("rank", "player", "role", "ordinal", "mu", "sigma", "matches", "wins"),
+        tuple(
+            (str(i), str(r.player), r.role, _num(r.ordinal), _num(r.mu), _num(r.sigma), str(r.matches), str(r.wins))
+            for i, r in zip(ladder.index, ladder.itertuples(index=False))
+        ),
+    )
+
+
+def section_title(s: Section) -> str:
+    return f"{s.task}, eps = {_eps(s.eps)}"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Text
+
+
+_NUMERIC = re.compile(r"-|-?[0-9.]+|\[-?[0-9.]+, -?[0-9.]+\]|\[-, -\]")
+
+
+def _clip(text: str, n: int = 24) -> str:
+    return text if len(text) <= n else text[: n - 1] + "~"
+
+
+def text_table(t: Table, width: int = WIDTH) -> list[str]:
+    """Render a table in at most ``width`` columns; columns that do not fit go on to a further block."""
+    header = [_clip(h) for h in t.header]
+    rows = [[_clip(c) for c in r] for r in t.rows]
+    widths = [max(len(header[j]), *(len(r[j]) for r in rows)) if rows else len(header[j]) for j in range(len(header))]
+    blocks, cur, used = [], [], widths[0]
+    for j in range(1, len(header)):
+        if cur and used + 2 + widths[j] > width:
+            blocks.append(cur)
+            cur, used = [], widths[0]
+        cur.append(j)
+        used += 2 + widths[j]
+    blocks.append(cur)
+
+    numeric = [bool(rows) and all(_NUMERIC.fullmatch(r[j]) for r in rows) for j in range(len(header))]
+
+    def line(cells, cols):
+        parts = [cells[0].ljust(widths[0])]
+        parts += [cells[j].rjust(widths[j]) if numeric[j] else cells[j].ljust(widths[j]) for j in cols]
+        return "  ".join(parts).rstrip()
+
+    out = textwrap.wrap(t.title, width)
+    for b, cols in enumerate(blocks):
+        if b:
+            out.append("")
+        out.append(line(header, cols))
+        out.append("  ".join(["-" * widths[0]] + ["-" * widths[j] for j in cols]))
+        out.extend(line(r, cols) for r in rows)
+    return out
+
+
+def leaderboard_text(
+    df: pd.DataFrame,
+    task: str | None = None,
+    *,
+    by: Literal["auto", "shield", "defender"] = "auto",
+    rng: M.SeedLike = 0,
+    reps: int = 2000,
+    conf: float = 0.95,
+    width: int = WIDTH,
+) -> str:
+    """The leaderboard as plain text, at most ``width`` (100) columns wide.
+
+    For each (task, eps): the attacker x shield matrix of mean normalised return; each cell's mean and IQM
+    with bootstrap CIs; shields ranked by worst case with their equilibrium weights; the zero-sum game's
+    value and mixtures; attackers ranked by damage. Then the openskill ladder, labelled as mixing the roles.
+    """
+    return render_text(build_leaderboard(df, task, by=by, rng=rng, reps=reps, conf=conf), width)
+
+
+def render_text(board: Leaderboard, width: int = WIDTH) -> str:
+    """Render a built :class:`Leaderboard` as text (see :func:`leaderboard_text`)."""
+    out: list[str] = []
+    for note in board.notes:
+        out += textwrap.wrap("NOTE: " + note, width)
+    for s in board.sections:
+        title = f" {section_title(s)} "
+        out += ["", title.center(width, "=")]
+        for note in s.notes:
+            out += textwrap.wrap(note, width)
+        for t in section_tables(s, board.conf, board.reps, board.method):
+            out += [""] + text_table(t, width)
+    out += ["", f" Ladder: {LADDER_LABEL} ".center(width, "=")]
+    out += text_table(ladder_table(board.ladder), width)
+    return "\n".join(out).lstrip("\n") + "\n"
