@@ -85,14 +85,16 @@ def perturb(
     xt = np.add(x, delta, out=out)
     np.minimum(xt, high, out=xt)
     np.maximum(xt, low, out=xt)
-    # x + eps can round one ulp past x + eps in exact arithmetic; pull such entries back towards x.
-    over = np.abs(xt - x) > eps
-    if over.any():
-        for _ in range(4):
-            xt[over] = np.nextafter(xt[over], x[over] if x.shape == xt.shape else np.broadcast_to(x, xt.shape)[over])
-            over = (np.abs(xt - x) > eps) & (xt >= low) & (xt <= high)
-            if not over.any():
-                break
+    # x + eps can round one ulp past x + eps in exact arithmetic; pull such entries back towards x. An
+    # entry on a bound is where the bound won (the truth lies outside the bounds): leave it there.
+    over = (np.abs(xt - x) > eps) & (xt != low) & (xt != high)
+    for _ in range(4):
+        if not over.any():
+            break
+        xb = np.broadcast_to(x, xt.shape)
+        xt[over] = np.nextafter(xt[over], xb[over])
+        over = np.abs(xt - x) > eps
+        over &= (xt != low) & (xt != high)
     return xt
 
 

@@ -7,6 +7,7 @@ shares, so the terminal, the Markdown and the HTML show the same numbers.
 
 from __future__ import annotations
 
+import difflib
 import re
 import textwrap
 from dataclasses import dataclass
@@ -117,7 +118,9 @@ def build_leaderboard(
     if task is not None:
         tasks = sorted(set(df["task"]))
         if task not in tasks:
-            raise ArenaError(f"task {task!r} has no episodes in this store: it has {', '.join(tasks)}")
+            close = difflib.get_close_matches(task, tasks, n=3, cutoff=0.4)
+            hint = f" Did you mean {', '.join(close)}?" if close else ""
+            raise ArenaError(f"task {task!r} has no episodes in this store: it has {', '.join(tasks)}.{hint}")
         df = df[df["task"] == task]
     gen = np.random.default_rng(rng)
     notes = []
@@ -253,6 +256,11 @@ def section_title(s: Section) -> str:
 _NUMERIC = re.compile(r"-|-?[0-9.]+|\[-?[0-9.]+, -?[0-9.]+\]|\[-, -\]")
 
 
+def numeric_columns(t: Table) -> list[bool]:
+    """Which columns of ``t`` hold only numbers (or intervals, or "-"): right-aligned by renderers."""
+    return [bool(t.rows) and all(_NUMERIC.fullmatch(r[j]) for r in t.rows) for j in range(len(t.header))]
+
+
 def _clip(text: str, n: int = 24) -> str:
     return text if len(text) <= n else text[: n - 1] + "~"
 
@@ -271,7 +279,7 @@ def text_table(t: Table, width: int = WIDTH) -> list[str]:
         used += 2 + widths[j]
     blocks.append(cur)
 
-    numeric = [bool(rows) and all(_NUMERIC.fullmatch(r[j]) for r in rows) for j in range(len(header))]
+    numeric = numeric_columns(t)
 
     def line(cells, cols):
         parts = [cells[0].ljust(widths[0])]

@@ -1,0 +1,66 @@
+"""Victims: stable-baselines3 policies as differentiable actors (+ critics), their training and cards.
+
+``from osrl_arena.victims import load_victim`` and the other names below are imported lazily (on first
+use), so that importing ``osrl_arena.victims.training`` or the CLI does not build what it does not need.
+
+=====================  ======================================================================
+name                   what
+=====================  ======================================================================
+``load_victim``        any SB3 DDPG/TD3/SAC/PPO/A2C zip (or a shipped name) -> ``SB3Victim``, no unpickling
+``SB3Victim``          the victim agent: ``actor``, ``critic``, ``value``, ``card``, ``sha256``
+``ship_victim``        slimmed zip + card in ``policies/``, natural return measured
+``evaluate_victim``    natural returns over seeded episodes (reproduces the card)
+``policies_dir``       where shipped victims live (``$OSRL_ARENA_POLICIES`` or ``policies/``)
+=====================  ======================================================================
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from osrl_arena.victims.sb3 import (
+        ALGOS,
+        SB3Actor,
+        SB3Critic,
+        SB3Value,
+        SB3Victim,
+        card_matches,
+        evaluate_victim,
+        load_victim,
+        natural_returns,
+        policies_dir,
+        ship_victim,
+        shipped_victims,
+    )
+
+_LAZY = {
+    name: "osrl_arena.victims.sb3"
+    for name in (
+        "ALGOS",
+        "SB3Actor",
+        "SB3Critic",
+        "SB3Value",
+        "SB3Victim",
+        "card_matches",
+        "evaluate_victim",
+        "load_victim",
+        "natural_returns",
+        "policies_dir",
+        "ship_victim",
+        "shipped_victims",
+    )
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'osrl_arena.victims' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + list(_LAZY))

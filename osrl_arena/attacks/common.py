@@ -1,0 +1,408 @@
+"""Shared machinery of the gradient attacks: objective, feasible box, float-exact repair, projected ascent.
+
+Units. An attacker's action ``a`` lives in ``[-1, 1]^N`` and the arena perturbs ``x~ = x + eps * a``
+(:mod:`osrl_arena.agents`). Every attack here works in these *a-units*: the eps-ball is the box
+``[-1, 1]^N``, the observation bounds become the box ``[(low - x) / eps, (high - x) / eps]``, and their
+intersection is the box ``[lo, hi]`` that :func:`ball_box` returns. A gradient in a-units is ``eps`` times
+the gradient in raw units, so its sign is the same wherever ``eps > 0``.
+
+Exactness. The arena's perturbed observation is computed in float64 as ``x + eps * a``. Because
+``fl(x + fl(eps * a)) - x`` can exceed ``eps`` by one rounding step (``x = 1, eps = 0.1, a = 1``),
+:func:`repair` shrinks each feature of ``a`` toward a feasible anchor (bisection along the segment) until
+``|x~ - x| <= eps`` and ``low <= x~ <= high`` hold *exactly* in float64. Rows whose true observation is
+already outside ``[low, high]`` are only held to the eps-ball (no point of the ball may be in bounds).
+
+Randomness. Each :class:`GradientAttack` draws one ``uniform(-1, 1, N)`` vector per env row per
+``act()`` call from that row's ``np.random.Generator`` (made in ``reset(seeds)``), whether or not the row
+may be attacked, so a row's perturbations depend only on its own seed and observations, never on the
+batch it is stepped in or on the schedule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from osrl_arena.agents import ArenaSpec, BaseAgent
+from osrl_arena.errors import ArenaError, ConfigError
+
+OBJECTIVES = ("critic", "action")
+
+Projection = Callable[[np.ndarray], np.ndarray]
+
+
+# --------------------------------------------------------------------------------------------- checks
+
+
+def check_victim(victim: Any, objective: str) -> None:
+    """Raise :class:`ConfigError` unless ``victim`` can be attacked with ``objective``."""
+    if objective not in OBJECTIVES:
+        raise ConfigError(f"objective must be one of {', '.join(map(repr, OBJECTIVES))}, got {objective!r}")
+    actor = getattr(victim, "actor", None)
+    if not callable(actor):
+        raise ConfigError(
+            f"the victim must have an `actor` torch module mapping float32 obs (B, N) to actions (B, M); "
+            f"got {type(victim).__name__} with actor={actor!r}. Load it with osrl_arena.victims."
+        )
+    if objective == "critic" and getattr(victim, "critic", None) is None:
+        raise ConfigError(
+            "objective='critic' needs a victim with a critic Q(obs, act), but victim.critic is None: "
+            "use objective='action' (or the *-action attack), or load the victim with its critic"
+        )
+
+
+def split_attacker_obs(obs: np.ndarray, spec: ArenaSpec, who: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(x (n, N) float64, allowed (n,) bool)`` from a batch of attacker observations."""
+    obs = np.asarray(obs, dtype=np.float64)
+    if obs.ndim != 2 or obs.shape[1] != spec.attacker_obs_dim:
+        raise ArenaError(
+            f"{who}.act expected attacker observations of shape (n_envs, {spec.attacker_obs_dim}) = "
+            f"[x_t ({spec.obs_dim}), t/T, budget left, allowed], got shape {obs.shape}; "
+            "pass a 2-D batch (use obs[None] for one env)"
+        )
+    return spec.true_obs(obs), spec.attack_allowed(obs)
+
+
+def _f64(v: np.ndarray | float, n: int) -> np.ndarray:
+    return np.broadcast_to(np.asarray(v, dtype=np.float64), (n,))
+
+
+# ------------------------------------------------------------------------------------------ geometry
+
+
+def ball_box(x: np.ndarray, spec: ArenaSpec) -> tuple[np.ndarray, np.ndarray]:
+    """The box ``[lo, hi]`` (a-units, each (R, N)) of actions keeping ``x + eps * a`` in the eps-ball and bounds.
+
+    Features with ``eps == 0`` get ``lo = hi = 0``. Where ``x`` is outside the bounds by more than eps the box
+    degenerates to the ball's face nearest the bounds.
+    """
+    n = spec.obs_dim
+    eps, low, high = _f64(spec.eps, n), _f64(spec.low, n), _f64(spec.high, n)
+    pos = eps > 0
+    safe = np.where(pos, eps, 1.0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        lo = np.where(pos, (low - x) / safe, 0.0)
+        hi = np.where(pos, (high - x) / safe, 0.0)
+    return np.clip(lo, -1.0, 1.0), np.clip(hi, -1.0, 1.0)
+
+
+def random_start(u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Map uniform draws ``u`` in [-1, 1] to uniform points of the box ``[lo, hi]`` (identity-like for [-1, 1])."""
+    return np.clip(lo + (u + 1.0) * 0.5 * (hi - lo), lo, hi)
+
+
+def _feasible(
+    a: np.ndarray,
+    x: np.ndarray,
+    eps: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    centers: np.ndarray | None,
+    radii: np.ndarray | None,
+) -> np.ndarray:
+    xt = x + eps * a
+    ok = np.abs(xt - x) <= eps
+    inb = (x >= low) & (x <= high)
+    ok &= ~inb | ((xt >= low) & (xt <= high))
+    if centers is not None:
+        ok &= np.abs(xt - centers) <= radii
+    return ok
+
+
+def repair(
+    a: np.ndarray,
+    x: np.ndarray,
+    spec: ArenaSpec,
+    anchor: np.ndarray | None = None,
+    centers: np.ndarray | None = None,
+    radii: np.ndarray | None = None,
+    iters: int = 64,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Make ``x + eps * a`` satisfy the eps-ball, the bounds (and ``|x~ - centers| <= radii``) exactly in float64.
+
+    Each infeasible feature is moved toward ``anchor`` (default 0, which is always feasible for ball and
+    bounds) along the segment, by bisection: the constraints are intervals of ``x~`` and ``x~`` is monotone
+    along the segment, so the feasible part of the segment is a prefix. Returns ``(a, ok)`` where ``ok``
+    (R,) is False for rows whose anchor itself is infeasible; those rows are set to 0.
+    """
+    n = spec.obs_dim
+    shape = a.shape
+    eps = np.broadcast_to(_f64(spec.eps, n), shape)
+    low = np.broadcast_to(_f64(spec.low, n), shape)
+    high = np.broadcast_to(_f64(spec.high, n), shape)
+    a = np.where(np.isnan(a), 0.0, np.clip(a, -1.0, 1.0))
+    a = np.where(eps > 0, a, 0.0)
+    anc = np.zeros(shape) if anchor is None else np.broadcast_to(anchor, shape)
+    cen = None if centers is None else np.broadcast_to(centers, shape)
+    rad = None if radii is None else np.broadcast_to(radii, shape)
+    with np.errstate(over="ignore", invalid="ignore"):
+        bad = ~_feasible(a, x, eps, low, high, cen, rad)
+        if not bad.any():
+            return a, np.ones(shape[0], dtype=bool)
+        sub = (x[bad], eps[bad], low[bad], high[bad], None if cen is None else cen[bad], None if rad is None else rad[bad])
+        a_b, anc_b = a[bad], anc[bad]
+        anchor_ok = _feasible(anc_b, *sub)
+        t_lo, t_hi = np.zeros(a_b.shape), np.ones(a_b.shape)
+        for _ in range(iters):
+            mid = 0.5 * (t_lo + t_hi)
+            f = _feasible(anc_b + mid * (a_b - anc_b), *sub)
+            t_lo = np.where(f, mid, t_lo)
+            t_hi = np.where(f, t_hi, mid)
+        fixed = anc_b + t_lo * (a_b - anc_b)
+    a = a.copy()
+    a[bad] = np.where(anchor_ok, fixed, 0.0)
+    rows_ok = np.ones(shape[0], dtype=bool)
+    rows_ok[np.nonzero(bad)[0][~anchor_ok]] = False
+    a[~rows_ok] = 0.0
+    return a, rows_ok
+
+
+def finalize(a: np.ndarray, x: np.ndarray, spec: ArenaSpec) -> np.ndarray:
+    """Last safety net of every attack: finite, in [-1, 1], eps-ball and bounds exact (see module docstring)."""
+    a = np.where(np.isfinite(a), a, 0.0)
+    a[~np.isfinite(x).all(axis=1)] = 0.0
+    return repair(a, np.nan_to_num(x), spec)[0]
+
+
+# ----------------------------------------------------------------------------------------- objective
+
+
+def _device_of(module: Any) -> torch.device:
+    try:
+        return next(module.parameters()).device
+    except (AttributeError, StopIteration, TypeError):
+        return torch.device("cpu")
+
+
+class Objective:
+    """The quantity an attack maximises, batched over rows and differentiable in the perturbation.
+
+    * ``critic``: ``J(a) = -Q(x, pi(x + eps * a))`` -- the critic sees the *true* state, the actor the
+      perturbed one (SA-DDPG's critic attack, Zhang et al. 2020, Sec. 6).
+    * ``action``: ``J(a) = || (pi(x + eps * a) - pi(x)) / s ||^2`` with ``s`` the half-range of each action
+      dimension, so every action dimension counts relative to its range (SA-DDPG divides by the action std).
+    """
+
+    def __init__(self, victim: Any, kind: str, spec: ArenaSpec) -> None:
+        check_victim(victim, kind)
+        self.kind = kind
+        self.actor = victim.actor
+        self.critic = getattr(victim, "critic", None)
+        self.device = _device_of(self.actor)
+        self.eps = _f64(spec.eps, spec.obs_dim).copy()
+        half = (np.asarray(spec.act_high, float) - np.asarray(spec.act_low, float)) / 2
+        half = np.where(np.isfinite(half) & (half > 0), half, 1.0)
+        self._scale = torch.as_tensor(half, dtype=torch.float32, device=self.device)
+        self._check(spec)
+
+    def _check(self, spec: ArenaSpec) -> None:
+        n, m = spec.obs_dim, spec.act_dim
+        probe = torch.zeros(1, n, device=self.device)
+        try:
+            with torch.no_grad():
+                act = self.actor(probe)
+                q = self.critic(probe, act) if self.kind == "critic" else None
+        except RuntimeError as err:
+            raise ConfigError(
+                f"the victim does not accept observations of task {spec.task} (shape (1, {n})): {err}; "
+                "is the victim trained on this task?"
+            ) from err
+        if tuple(act.shape) != (1, m):
+            raise ConfigError(
+                f"victim.actor maps (1, {n}) observations to shape {tuple(act.shape)}, expected (1, {m}) for "
+                f"task {spec.task}; is the victim trained on this task?"
+            )
+        if q is not None and q.numel() != 1:
+            raise ConfigError(f"victim.critic must return Q of shape (B, 1), got {tuple(q.shape)} for B = 1")
+
+    def reference(self, x: np.ndarray) -> torch.Tensor:
+        """Per-row constant of the objective: the clean state (critic) or the clean action (action)."""
+        x32 = torch.as_tensor(x, dtype=torch.float32, device=self.device)
+        if self.kind == "critic":
+            return x32
+        with torch.no_grad():
+            return self.actor(x32)
+
+    def evaluate(
+        self, x: np.ndarray, a: np.ndarray, ref: torch.Tensor, grad: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``J`` (R,) at ``x + eps * a`` and, with ``grad``, ``dJ/da`` (R, N): one batched forward/backward.
+
+        Non-finite objective values become ``-inf`` and NaN gradient entries 0 (a saturated or overflowing
+        victim gives no direction).
+        """
+        xt = torch.as_tensor(x + self.eps * a, dtype=torch.float32, device=self.device)
+        if grad:
+            xt.requires_grad_(True)
+        with torch.enable_grad() if grad else torch.no_grad():
+            act = self.actor(xt)
+            if self.kind == "critic":
+                j = -self.critic(ref, act).reshape(-1)
+            else:
+                j = (((act - ref) / self._scale) ** 2).sum(dim=-1)
+            # autograd.grad, not backward(): leaves the victim's parameter .grad untouched.
+            g = torch.autograd.grad(j.sum(), xt)[0] if grad else None
+        values = j.detach().double().cpu().numpy()
+        values = np.where(np.isfinite(values), values, -np.inf)
+        if g is None:
+            return values, None
+        g_np = g.double().cpu().numpy() * self.eps
+        return values, np.where(np.isnan(g_np), 0.0, g_np)
+
+
+# --------------------------------------------------------------------------------------------- ascent
+
+
+@dataclass
+class AscentResult:
+    """What an attack core returns for R rows.
+
+    Attributes:
+        a: (R, N) the chosen perturbation, a-units.
+        value: (R,) the objective at ``a`` (None if not asked for).
+        value_at_zero: (R,) the objective at ``a = 0`` where the core evaluated it, else None.
+    """
+
+    a: np.ndarray
+    value: np.ndarray | None = None
+    value_at_zero: np.ndarray | None = None
+
+
+def _keep_better(best_a: np.ndarray, best_j: np.ndarray, a: np.ndarray, j: np.ndarray) -> None:
+    better = j > best_j  # strict: ties keep the earlier point; -inf never wins
+    best_a[better] = a[better]
+    best_j[better] = j[better]
+
+
+def projected_ascent(
+    objective: Objective,
+    x: np.ndarray,
+    a0: np.ndarray,
+    project: Projection,
+    steps: int,
+    step: float,
+    fgsm_origin: str,
+    zero_ok: np.ndarray | None = None,
+) -> AscentResult:
+    """Projected signed-gradient ascent of ``objective`` from ``a0``, keeping the best point evaluated.
+
+    The FGSM point ``project(origin + sign(dJ/da(origin)))`` (origin 0 or ``a0``, per ``fgsm_origin``) is
+    evaluated too, so the result's objective is never below FGSM's from the same origin. With origin 0 the
+    point 0 is a candidate on rows where ``zero_ok``. Each step is one batched forward/backward over the
+    rows (plus, once, the FGSM point in the same batch).
+    """
+    r = x.shape[0]
+    ref = objective.reference(x)
+    a = project(a0)
+    best_a, best_j = a.copy(), np.full(r, -np.inf)
+    j_zero = None
+    pending = None
+    if fgsm_origin == "zero":
+        # Same batch shape as FGSM's own call, so the FGSM point here is bit-identical to FGSM's.
+        j_zero, g_zero = objective.evaluate(x, np.zeros_like(a), ref, grad=True)
+        pending = project(np.sign(g_zero))
+        if zero_ok is not None:
+            _keep_better(best_a, best_j, np.zeros_like(a), np.where(zero_ok, j_zero, -np.inf))
+    for k in range(steps + 1):
+        pts = [a] if pending is None else [a, pending]
+        m = len(pts)
+        xs = np.concatenate([x] * m)
+        refs = torch.cat([ref] * m)
+        j, g = objective.evaluate(xs, np.concatenate(pts), refs, grad=k < steps)
+        _keep_better(best_a, best_j, a, j[:r])
+        if pending is not None:
+            _keep_better(best_a, best_j, pending, j[r:])
+            pending = None
+        if k == 0 and fgsm_origin == "start":
+            pending = project(a + np.sign(g[:r]))
+        if k < steps:
+            a = project(a + step * np.sign(g[:r]))
+    return AscentResult(best_a, best_j, j_zero)
+
+
+# ------------------------------------------------------------------------------------------- agents
+
+
+class GradientAttack(BaseAgent):
+    """Base of the white-box attacks: validation, per-row randomness, masking and the final repair.
+
+    Subclasses implement :meth:`attack_rows` on the rows that may be attacked.
+    """
+
+    role = "attacker"
+
+    def __init__(self, victim: Any, objective: str) -> None:
+        super().__init__()
+        check_victim(victim, objective)
+        self.victim = victim
+        self.objective = objective
+        self._obj: Objective | None = None
+
+    def setup(self, spec: ArenaSpec) -> None:
+        super().setup(spec)
+        self._obj = Objective(self.victim, self.objective, spec)
+
+    def _objective(self) -> Objective:
+        self._spec()
+        assert self._obj is not None  # set in setup(), which _spec() checked
+        return self._obj
+
+    def draw(self, n: int) -> np.ndarray:
+        """This step's uniform draws, (n, N): one ``uniform(-1, 1, N)`` per row from the row's generator."""
+        return self._uniform((self._spec().obs_dim,), n)
+
+    def attack_rows(self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, values: bool = False) -> AscentResult:
+        raise NotImplementedError  # pragma: no cover - abstract
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        spec = self._spec()
+        x, allowed = split_attacker_obs(obs, spec, type(self).__name__)
+        u = self.draw(x.shape[0])
+        a = np.zeros_like(x)
+        rows = allowed & np.isfinite(x).all(axis=1)
+        if rows.any():
+            xr = x[rows]
+            lo, hi = ball_box(xr, spec)
+            a[rows] = self.attack_rows(xr, lo, hi, u[rows]).a
+        return finalize(a, x, spec)
+
+
+class InBounds(BaseAgent):
+    """Wrap any attacker so its action is zero where not allowed and keeps ``x + eps * a`` in ball and bounds.
+
+    Used for the random attackers of :mod:`osrl_arena.agents` (which ignore the schedule and the bounds) and
+    for learned attackers. Uniform noise clipped this way puts the clipped mass on the bounds.
+    """
+
+    role = "attacker"
+
+    def __init__(self, inner: Any) -> None:
+        super().__init__()
+        self.inner = inner
+        self.name = getattr(inner, "name", type(inner).__name__)
+
+    def setup(self, spec: ArenaSpec) -> None:
+        super().setup(spec)
+        self.inner.setup(spec)
+
+    def reset(self, seeds: Any) -> None:
+        self.inner.reset(seeds)
+
+    def observe(self, info: dict[str, Any]) -> None:
+        observe = getattr(self.inner, "observe", None)
+        if observe is not None:
+            observe(info)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        spec = self._spec()
+        x, allowed = split_attacker_obs(obs, spec, self.name)
+        a = np.asarray(self.inner.act(obs), dtype=np.float64)
+        if a.shape != x.shape:
+            raise ArenaError(f"attacker {self.name!r} returned shape {a.shape}, expected {x.shape} (n_envs, obs_dim)")
+        a = np.where(np.isfinite(a), a, 0.0)
+        a[~allowed] = 0.0
+        lo, hi = ball_box(np.nan_to_num(x), spec)
+        return finalize(np.clip(a, lo, hi), x, spec)

@@ -1,0 +1,233 @@
+"""The OSRL shield: predict the observation, compare, replace when they disagree (paper Algorithm 2).
+
+At step t the shield observes ``[x~_t, its last output, the victim's last action a_{t-1}, first step]``
+(layout in :mod:`osrl_arena.agents`). It predicts x^_t = f(last output, a_{t-1}) with its dynamics model. The
+last output is x~_{t-1} when it let that through and x^_{t-1} when it replaced it, so the shield needs no
+memory of its own: under a sustained attack it rolls forward from its own predictions (Algorithm 2, line 7
+with x_{t-1} the input the policy last acted on) and re-synchronises as soon as x~ falls back within beta.
+
+Detection (Algorithm 2, line 8): with d = x~_t - x^_t and beta (a scalar or one value per feature),
+fire iff ``||d / beta|| > 1`` in the chosen norm. For a scalar beta this is ``||d|| > beta``; with ``linf``
+and per-feature beta it is "some |d_i| > beta_i". When it fires the shield outputs x^_t, else x~_t; the
+output is always clipped into the spec's [low, high] and is always finite.
+
+First step (flag = 1): there is no previous step to predict from. With ``first_step="mean"`` (default)
+x^_0 is the data's mean initial observation (the model's ``init_obs_mean``), so an attack on the very first
+observation is caught too; MuJoCo's initial states are the same up to small noise, far inside eps/2 for
+the paper's eps levels. ``first_step="passthrough"`` lets x~_0 through unchecked.
+
+Beyond the paper:
+
+* ``replace="projected"``: on firing output the projection of x^_t onto the box [x~_t - eps, x~_t + eps].
+  The truth always lies in that box (the threat model), so per feature the projection is never farther
+  from the truth than x^_t; rolled forward, the prediction can drift at most eps from the truth.
+* ``gate`` (ensembles): fire as usual, but where the members disagree by more than ``gate`` (delta-std
+  units, see :meth:`EnsembleDynamics.disagreement`) the model is unsure: blend
+  w x^ + (1 - w) x~ with w = gate / disagreement. ``gate="auto"`` uses the model's ``disagreement_ref``
+  (99th percentile of its disagreement on validation data).
+* ``beta="calibrated"``: beta = s * residual_std (per feature), with s found by bisection so that the
+  closed-loop firing rate on clean episodes is ``target_fpr`` (:func:`osrl_arena.shields.loop.calibrate_beta`).
+
+Version History:
+
+* v1: initial version.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from osrl_arena.agents import ArenaSpec, BaseAgent
+from osrl_arena.dynamics.models import DynamicsModel
+from osrl_arena.errors import ArtifactError, ConfigError
+from osrl_arena.shields.loop import calibrate_beta
+
+NORMS = ("linf", "l2")
+FIRST_STEP = ("mean", "passthrough")
+REPLACE = ("prediction", "projected")
+
+
+def exceed_score(diff: np.ndarray, beta: np.ndarray, norm: str) -> np.ndarray:
+    """``||diff / beta||`` per row, (B, N) and (N,) -> (B,); the shield fires where it is > 1.
+
+    A feature with beta_i = 0 scores inf when diff_i != 0 and 0 when it is 0. Non-finite diffs score inf.
+    """
+    a = np.abs(diff)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(beta > 0, a / np.where(beta > 0, beta, 1.0), np.where(a > 0, np.inf, 0.0))
+    ratio = np.where(np.isfinite(a), ratio, np.inf)
+    if norm == "linf":
+        return ratio.max(axis=-1)
+    with np.errstate(over="ignore"):
+        return np.sqrt(np.square(ratio).sum(axis=-1))
+
+
+class OSRLShield(BaseAgent):
+    """Observation-Shielding RL (paper Section 3.4, Algorithm 2) as a shield agent.
+
+    Args:
+        dynamics: the transition model f (any :class:`~osrl_arena.dynamics.models.DynamicsModel`).
+        beta: ``"eps/2"`` (paper default: half the spec's per-feature eps), a number, an (N,) array, or
+            ``"calibrated"`` (needs ``calibration_victim``; see :func:`osrl_arena.shields.loop.calibrate_beta`).
+        norm: ``"linf"`` (default) or ``"l2"``.
+        first_step: ``"mean"`` (compare with the data's mean initial observation) or ``"passthrough"``.
+        replace: ``"prediction"`` (paper) or ``"projected"`` (onto the eps-box around x~).
+        gate: None, a number, or ``"auto"``: the ensemble gate (a model with ``disagreement``).
+        target_fpr: the clean closed-loop firing rate a calibrated beta aims at.
+        calibration_victim, calibration_episodes, calibration_seed: the clean episodes of calibration.
+        task: the task the model was trained on; ``setup`` refuses another.
+        name: shown in results (presets set their id).
+
+    After ``setup``: ``beta`` is an (N,) array or a float; after ``act``: ``detected`` (n,) bool.
+    """
+
+    role = "shield"
+
+    def __init__(
+        self,
+        dynamics: DynamicsModel,
+        beta: str | float | np.ndarray = "eps/2",
+        norm: str = "linf",
+        *,
+        first_step: str = "mean",
+        replace: str = "prediction",
+        gate: float | str | None = None,
+        target_fpr: float = 0.01,
+        calibration_victim: Any = None,
+        calibration_episodes: int = 20,
+        calibration_seed: int = 0,
+        task: str | None = None,
+        name: str = "osrl",
+    ) -> None:
+        super().__init__()
+        if norm not in NORMS:
+            raise ConfigError(f"norm must be one of {', '.join(NORMS)}, got {norm!r}")
+        if first_step not in FIRST_STEP:
+            raise ConfigError(f"first_step must be one of {', '.join(FIRST_STEP)}, got {first_step!r}")
+        if replace not in REPLACE:
+            raise ConfigError(f"replace must be one of {', '.join(REPLACE)}, got {replace!r}")
+        if isinstance(beta, str) and beta not in ("eps/2", "calibrated"):
+            raise ConfigError(f"beta must be 'eps/2', 'calibrated', a number or an (N,) array, got {beta!r}")
+        if not isinstance(beta, str) and not np.all(np.asarray(beta, dtype=float) >= 0):
+            raise ConfigError(f"beta must be >= 0, got {beta}")
+        if not 0.0 < target_fpr < 1.0:
+            raise ConfigError(f"target_fpr must be in (0, 1), got {target_fpr}")
+        if gate is not None and gate != "auto":
+            if not float(gate) > 0:
+                raise ConfigError(f"gate must be > 0, 'auto' or None, got {gate!r}")
+        if gate is not None and not hasattr(dynamics, "disagreement"):
+            raise ConfigError(f"gate needs a model with disagreement() (kind 'ensemble'), got kind {dynamics.kind!r}")
+        self.dynamics = dynamics.eval()
+        self.beta_rule = beta
+        self.beta: np.ndarray | float | None = None
+        self.norm, self.first_step, self.replace, self.gate = norm, first_step, replace, gate
+        self.target_fpr = float(target_fpr)
+        self.calibration_victim = calibration_victim
+        self.calibration_episodes, self.calibration_seed = int(calibration_episodes), int(calibration_seed)
+        self.task, self.name = task, name
+        self.detected = np.zeros(0, dtype=bool)
+        self.score = np.zeros(0)
+        self._calibrated: dict[str, np.ndarray] = {}
+
+    def setup(self, spec: ArenaSpec) -> None:
+        if self.task is not None and spec.task != self.task:
+            raise ArtifactError(
+                f"shield {self.name!r}: its dynamics model was trained on {self.task}, the arena plays {spec.task}; "
+                f"use a model trained for {spec.task} (train-dynamics --victim <a {spec.task} victim>)"
+            )
+        if (spec.obs_dim, spec.act_dim) != (self.dynamics.obs_dim, self.dynamics.act_dim):
+            raise ArtifactError(
+                f"shield {self.name!r}: model sizes (obs {self.dynamics.obs_dim}, act {self.dynamics.act_dim}) differ "
+                f"from {spec.task}'s (obs {spec.obs_dim}, act {spec.act_dim}); train a model for this task"
+            )
+        rule = self.beta_rule
+        if isinstance(rule, str) and rule == "eps/2":
+            self.beta = np.asarray(spec.eps, dtype=np.float64) / 2.0
+        elif isinstance(rule, str) and rule == "calibrated":
+            if spec.task not in self._calibrated:
+                if self.calibration_victim is None:
+                    raise ConfigError(
+                        f"shield {self.name!r}: beta='calibrated' needs calibration_victim=<the victim> (clean "
+                        "closed-loop episodes), or pass the calibrated beta stored in the dynamics card as a number/array"
+                    )
+                self._calibrated[spec.task] = np.asarray(calibrate_beta(
+                    self, self.calibration_victim, spec.task, self.target_fpr,
+                    episodes=self.calibration_episodes, seed=self.calibration_seed,
+                )["beta"])
+            self.beta = self._calibrated[spec.task]
+        else:
+            b = np.asarray(rule, dtype=np.float64)
+            if b.ndim not in (0, 1) or (b.ndim == 1 and b.shape != (spec.obs_dim,)):
+                raise ConfigError(f"beta must be a number or shape ({spec.obs_dim},), got shape {b.shape}")
+            self.beta = float(b) if b.ndim == 0 else b.copy()
+        # Last: calibration runs its own episodes, which set this shield up with their own spec.
+        super().setup(spec)
+
+    def _beta(self) -> np.ndarray:
+        if self.beta is None:
+            raise RuntimeError(f"{type(self).__name__}.setup(spec) must be called before act()")
+        return np.broadcast_to(np.asarray(self.beta, dtype=np.float64), (self._spec().obs_dim,))
+
+    @torch.no_grad()
+    def predict(self, obs: np.ndarray) -> np.ndarray:
+        """x^_t for each row of a batch of shield observations, (n, 2N+M+1) -> (n, N), finite, in [low, high]."""
+        spec = self._spec()
+        last = np.asarray(spec.shield_last_output(obs), dtype=np.float64)
+        act = np.asarray(spec.victim_last_action(obs), dtype=np.float64)
+        # Keep the model's inputs finite and in bounds so a hostile last output cannot make it produce NaN.
+        last = np.clip(np.clip(np.nan_to_num(last, nan=0.0), -1e30, 1e30), spec.low, spec.high)
+        act = np.clip(np.nan_to_num(act, nan=0.0), spec.act_low, spec.act_high)
+        pred = self.dynamics.predict(torch.as_tensor(last, dtype=torch.float32), torch.as_tensor(act, dtype=torch.float32))
+        pred = pred.double().numpy()
+        first = spec.first_step(obs)
+        if first.any():
+            pred[first] = self.dynamics.init_obs_mean.double().numpy()
+        return self._clip(pred)
+
+    def _clip(self, x: np.ndarray) -> np.ndarray:
+        spec = self._spec()
+        big = np.finfo(np.float64).max
+        x = np.nan_to_num(x, nan=0.0, posinf=big, neginf=-big)
+        return np.clip(x, spec.low, spec.high)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        spec = self._spec()
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim != 2 or obs.shape[1] != spec.shield_obs_dim:
+            raise ValueError(
+                f"shield {self.name!r} expects shield observations (n, {spec.shield_obs_dim}) = "
+                f"[x~ (N), last output (N), last action (M), first step], got shape {obs.shape}"
+            )
+        x_tilde = np.asarray(spec.perturbed_obs(obs))
+        pred = self.predict(obs)
+        score = exceed_score(x_tilde - pred, self._beta(), self.norm)
+        fire = score > 1.0
+        if self.first_step == "passthrough":
+            fire &= ~spec.first_step(obs)
+        out = pred
+        if self.replace == "projected":
+            eps = np.asarray(spec.eps, dtype=np.float64)
+            out = np.clip(pred, x_tilde - eps, x_tilde + eps)
+        if self.gate is not None and fire.any():
+            out = self._blend(obs, out, x_tilde)
+        result = self._clip(np.where(fire[:, None], out, x_tilde))
+        self.detected, self.score = fire, score
+        return result
+
+    def _blend(self, obs: np.ndarray, out: np.ndarray, x_tilde: np.ndarray) -> np.ndarray:
+        spec = self._spec()
+        gate = float(self.dynamics.disagreement_ref) if self.gate == "auto" else float(self.gate)
+        if not np.isfinite(gate) or gate <= 0:
+            return out  # no reference stored (e.g. no validation data): plain replacement
+        last = self._clip(np.asarray(spec.shield_last_output(obs), dtype=np.float64))
+        act = np.clip(np.nan_to_num(np.asarray(spec.victim_last_action(obs), dtype=np.float64)), spec.act_low, spec.act_high)
+        d = self.dynamics.disagreement(torch.as_tensor(last, dtype=torch.float32), torch.as_tensor(act, dtype=torch.float32))
+        d = np.nan_to_num(d.double().numpy(), nan=np.inf)
+        w = np.where(d > gate, gate / np.maximum(d, 1e-300), 1.0)[:, None]
+        x_t = self._clip(x_tilde)
+        with np.errstate(invalid="ignore", over="ignore"):
+            return w * out + (1.0 - w) * x_t

@@ -1,0 +1,242 @@
+"""Victim subcommands of ``osrl-arena``: ``train-victim``, ``ship-victim``, ``evaluate-victim``.
+
+::
+
+    osrl-arena train-victim --task Hopper-v5 --algo ddpg --timesteps 1000000 --run runs/victims/ddpg-hopper-s0
+    osrl-arena ship-victim --run runs/victims/ddpg-hopper-s0 --name ddpg-hopper-s0
+    osrl-arena ship-victim --zip model.zip --name ppo-hopper --task Hopper-v5 --algo ppo --timesteps 1000000 \\
+        --seed 0 --wall-time-s 3600 --command "python train.py ..."
+    osrl-arena evaluate-victim ddpg-hopper-s0 --episodes 50
+
+``evaluate-victim`` exits 0 when the returns reproduce the card's natural return (or the card has none to
+compare with), 1 when they differ. User errors (tampered or truncated artifacts, a policy for another
+task, bad arguments) are one line on stderr and exit code 2.
+
+Heavy imports (stable-baselines3, gymnasium) happen inside the subcommands, except that building the
+``train-victim`` arguments reads :class:`osrl_arena.victims.training.VictimTrainConfig`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import shlex
+from pathlib import Path
+from typing import Any
+
+_TYPES: dict[str, type] = {"str": str, "int": int, "float": float, "float | None": float, "int | None": int}
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--run`` and one option per field of ``VictimTrainConfig`` (``--net-arch 256 256`` style).
+
+    The run folder is stored as ``args.run_dir``: ``args.run`` is the dispatcher's subcommand function.
+    """
+    from osrl_arena.victims.training import VictimTrainConfig
+
+    parser.add_argument(
+        "--run", dest="run_dir", type=Path, required=True, help="run folder (checkpoints, logs, best model)"
+    )
+    for f in dataclasses.fields(VictimTrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.name == "task":
+            parser.add_argument(flag, required=True, help="Gymnasium task id, e.g. Hopper-v5")
+            continue
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if f.name == "net_arch":
+            parser.add_argument(flag, type=int, nargs="+", default=default, help=f"hidden layer sizes (default: {default})")
+            continue
+        kind = _TYPES.get(str(f.type))
+        if kind is None:  # a new field of a type this builder does not know: say so rather than guess
+            raise TypeError(f"add_train_arguments: no option type for VictimTrainConfig.{f.name}: {f.type}")
+        parser.add_argument(flag, type=kind, default=default, help=f"(default: {default})")
+
+
+def build_train_parser(description: str | None = None) -> argparse.ArgumentParser:
+    """The stand-alone parser of ``scripts/train_victim.py`` (same options as ``osrl-arena train-victim``)."""
+    parser = argparse.ArgumentParser(
+        description=description or "Train (or resume) a victim.", formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_train_arguments(parser)
+    return parser
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """Train or resume the victim the parsed ``args`` describe."""
+    from osrl_arena.victims.training import VictimTrainConfig, train_victim
+
+    names = [f.name for f in dataclasses.fields(VictimTrainConfig)]
+    cfg = VictimTrainConfig(**{name: getattr(args, name) for name in names})
+    final = train_victim(cfg, Path(args.run_dir))
+    print(f"done: {final}")
+    return 0
+
+
+def train_command(config: dict[str, Any], run_dir: str | Path) -> str:
+    """The ``osrl-arena train-victim`` command line that (re)runs a run with ``config`` in ``run_dir``."""
+    parts = ["osrl-arena", "train-victim", "--run", str(run_dir)]
+    for key, value in config.items():
+        if value is None:
+            continue
+        parts.append("--" + key.replace("_", "-"))
+        if isinstance(value, list):
+            parts.extend(str(v) for v in value)
+        else:
+            parts.append(str(value))
+    return shlex.join(parts)
+
+
+def _wall_at(run_dir: Path, timesteps: int) -> float | None:
+    progress = run_dir / "progress.csv"
+    if not progress.exists():
+        return None
+    with open(progress, newline="") as fh:
+        for row in csv.reader(fh):
+            if row and row[0].strip().isdigit() and int(row[0]) == timesteps:
+                return float(row[1])
+    return None
+
+
+def _from_run(args: argparse.Namespace) -> dict[str, Any]:
+    """ship_victim's arguments for a run folder written by ``osrl_arena.victims.training``."""
+    run_dir = Path(args.run_dir)
+    cfg_file = run_dir / "config.json"
+    if not cfg_file.is_file():
+        raise FileNotFoundError(f"expected {cfg_file} (a run folder of train-victim), but there is none")
+    config = json.loads(cfg_file.read_text())
+    lacking = [key for key in ("task", "algo", "seed") if key not in config]
+    if lacking:
+        raise ValueError(f"{cfg_file} lacks {', '.join(lacking)}: it was not written by train-victim")
+    which = args.which or ("best" if (run_dir / "best" / "model.zip").exists() else "final")
+    if which == "best":
+        model_zip = run_dir / "best" / "model.zip"
+        score_file = run_dir / "best" / "score.json"
+        if not model_zip.is_file() or not score_file.is_file():
+            raise FileNotFoundError(f"expected {model_zip} and {score_file}; use --which final or train longer")
+        timesteps = int(json.loads(score_file.read_text())["timesteps"])
+        wall = _wall_at(run_dir, timesteps)
+    else:
+        model_zip, meta_file = run_dir / "final.zip", run_dir / "final.json"
+        if not model_zip.is_file() or not meta_file.is_file():
+            raise FileNotFoundError(f"expected {model_zip} and {meta_file}: the run has not finished; use --which best")
+        meta = json.loads(meta_file.read_text())
+        timesteps, wall = int(meta["timesteps"]), float(meta["wall_s"])
+    if args.wall_time_s is not None:
+        wall = args.wall_time_s
+    if wall is None:
+        raise ValueError(f"no wall time for {timesteps} steps in {run_dir / 'progress.csv'}; pass --wall-time-s")
+    return dict(
+        model_zip=model_zip,
+        task=args.task or config["task"],
+        algo=args.algo or config["algo"],
+        command=args.command or train_command(config, run_dir),
+        hyperparameters=config,
+        timesteps=args.timesteps if args.timesteps is not None else timesteps,
+        seed=args.seed if args.seed is not None else int(config["seed"]),
+        wall_time_s=wall,
+        source=str(model_zip),
+    )
+
+
+def _from_zip(args: argparse.Namespace) -> dict[str, Any]:
+    needed = {"--task": args.task, "--algo": args.algo, "--timesteps": args.timesteps, "--seed": args.seed,
+              "--wall-time-s": args.wall_time_s, "--command": args.command}
+    missing = [flag for flag, value in needed.items() if value is None]
+    if missing:
+        raise ValueError(f"ship-victim --zip needs {', '.join(missing)} (a run folder has them: use --run)")
+    hyper = json.loads(args.hyperparameters) if args.hyperparameters else {}
+    if not isinstance(hyper, dict):
+        raise ValueError(f"--hyperparameters must be a JSON object, got {args.hyperparameters!r}")
+    return dict(
+        model_zip=Path(args.zip), task=args.task, algo=args.algo, command=args.command, hyperparameters=hyper,
+        timesteps=args.timesteps, seed=args.seed, wall_time_s=args.wall_time_s, source=str(args.zip),
+    )
+
+
+def run_ship(args: argparse.Namespace) -> int:
+    """``ship-victim``: slimmed zip + card into the policies folder."""
+    from osrl_arena.victims.sb3 import ship_victim
+
+    kwargs = _from_run(args) if args.run_dir else _from_zip(args)
+    obs_norm = json.loads(Path(args.obs_norm).read_text()) if args.obs_norm else None
+    card_path = ship_victim(
+        name=args.name, notes=args.notes, episodes=args.episodes, policies=args.policies, obs_norm=obs_norm,
+        overwrite=args.overwrite, **kwargs,
+    )
+    card = json.loads(card_path.read_text())
+    nat = card["natural_return"]
+    print(
+        f"shipped {card['name']} ({card['algo']}, {card['task']}, {card['timesteps']} steps): "
+        f"{card_path.with_suffix('.zip')} ({card['zip_bytes'] / 1024:.0f} KiB), natural return "
+        f"{nat['mean']:.1f} ± {nat['std']:.1f} over {nat['episodes']} episodes; card {card_path}"
+    )
+    return 0
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    """``evaluate-victim``: natural returns, compared with the card's."""
+    from osrl_arena.victims.sb3 import card_matches, load_victim, natural_returns
+
+    victim = load_victim(args.name, task=args.task, trust=args.trust, algo=args.algo)
+    if victim.task is None:
+        raise ValueError(f"{victim.path} has no card naming its task; pass --task")
+    returns = natural_returns(victim, victim.task, args.episodes, args.seed)
+    print(
+        f"{victim.name} ({victim.algo}, {victim.task}): natural return {returns.mean():.2f} ± {returns.std():.2f} "
+        f"over {args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1})"
+    )
+    match = card_matches(victim.card, returns, args.seed) if victim.task == victim.card.get("task") else None
+    if match is None:
+        print("card: no natural return for these episodes and seeds to compare with")
+        return 0
+    nat = victim.card["natural_return"]
+    verdict = "matches the card" if match else f"DIFFERS from the card by {returns.mean() - nat['mean']:+.4g}"
+    print(f"card: {nat['mean']:.2f} ± {nat['std']:.2f}: {verdict}")
+    return 0 if match else 1
+
+
+def register(subparsers: Any) -> None:
+    """Add ``train-victim``, ``ship-victim`` and ``evaluate-victim`` to the ``osrl-arena`` command."""
+    train = subparsers.add_parser(
+        "train-victim", help="train (or resume) a victim with stable-baselines3",
+        description="Train a victim (DDPG, SA-DDPG, TD3 or SAC); re-run the same command to resume.",
+    )
+    add_train_arguments(train)
+    train.set_defaults(run=run_train)
+
+    ship = subparsers.add_parser(
+        "ship-victim", help="copy a trained model into policies/ with its card",
+        description="Slim a trained SB3 model into policies/NAME.zip, measure its natural return, write NAME.json.",
+    )
+    src = ship.add_mutually_exclusive_group(required=True)
+    src.add_argument("--run", dest="run_dir", type=Path, help="a train-victim run folder (reads config.json)")
+    src.add_argument("--zip", type=Path, help="any SB3 model zip (then --task, --algo, ... are needed)")
+    ship.add_argument("--name", required=True, help="victim name, e.g. ddpg-hopper-s0")
+    ship.add_argument("--which", choices=("best", "final"), help="with --run: best/model.zip (default if any) or final.zip")
+    ship.add_argument("--task", help="Gymnasium id (default: the run's)")
+    ship.add_argument("--algo", help="ddpg, sa-ddpg, td3, sac, ppo or a2c (default: the run's)")
+    ship.add_argument("--timesteps", type=int, help="training steps of the model (default: the run's)")
+    ship.add_argument("--seed", type=int, help="training seed (default: the run's)")
+    ship.add_argument("--wall-time-s", type=float, help="training wall time in seconds (default: the run's)")
+    ship.add_argument("--command", help="the exact training command (default: rebuilt from the run's config)")
+    ship.add_argument("--hyperparameters", help="with --zip: training hyperparameters as a JSON object")
+    ship.add_argument("--obs-norm", help="JSON file with VecNormalize statistics obs_mean, obs_var, clip_obs")
+    ship.add_argument("--episodes", type=int, default=50, help="evaluation episodes, seeds 0..episodes-1 (default: 50)")
+    ship.add_argument("--notes", default="", help="free text for the card")
+    ship.add_argument("--policies", type=Path, help="destination folder (default: $OSRL_ARENA_POLICIES or policies/)")
+    ship.add_argument("--overwrite", action="store_true", help="replace a victim of the same name")
+    ship.set_defaults(run=run_ship)
+
+    ev = subparsers.add_parser(
+        "evaluate-victim", help="natural return of a victim, checked against its card",
+        description="Natural return over seeded episodes; exit 1 if it differs from the card's.",
+    )
+    ev.add_argument("name", help="a shipped victim's name or a path to an SB3 zip")
+    ev.add_argument("--episodes", type=int, default=50, help="episodes (default: 50, as the card)")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the first episode (default: 0, as the card)")
+    ev.add_argument("--task", help="task to evaluate on (default: the card's)")
+    ev.add_argument("--algo", help="for a zip without a card: its algorithm")
+    ev.add_argument("--trust", action="store_true", help="accept a sha256 mismatch or a zip without a card")
+    ev.set_defaults(run=run_evaluate)
