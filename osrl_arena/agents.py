@@ -205,7 +205,11 @@ class ConstantVictim(BaseAgent):
         super().__init__()
         self.action = action
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        spec = self._spec()
+    def setup(self, spec: ArenaSpec) -> None:
+        super().setup(spec)
         a = (spec.act_low + spec.act_high) / 2 if self.action is None else np.asarray(self.action, float)
-        return np.broadcast_to(a, (obs.shape[0], spec.act_dim)).copy()
+        self._row = np.broadcast_to(a, (spec.act_dim,)).astype(np.float64)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        self._spec()
+        return self._row[None].repeat(obs.shape[0], axis=0)

@@ -130,6 +130,7 @@ class ArenaEnv(AECEnv):
         self._allowed = False
         self._attacked = False
         self._needs_reset = True
+        self._seeded = False
 
     # -- PettingZoo API -------------------------------------------------------------------------------
     def observation_space(self, agent: str) -> spaces.Box:
@@ -146,11 +147,16 @@ class ArenaEnv(AECEnv):
         return self._victim_obs.copy()
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
-        # One seed drives everything random in the env: the task's initial state and the schedule.
-        seq = np.random.SeedSequence(seed)
-        task_seed, sched_seed = (int(s.generate_state(1)[0]) for s in seq.spawn(2))
-        self._rng = np.random.default_rng(sched_seed)
-        x, _ = self.task_env.reset(seed=task_seed)
+        # One seed drives everything random in the env: the task's initial state and the schedule. Without
+        # a seed, both continue their random streams (Gymnasium's convention), once seeded.
+        if seed is not None or not self._seeded:
+            seq = np.random.SeedSequence(seed)
+            task_seed, sched_seed = (int(s.generate_state(1)[0]) for s in seq.spawn(2))
+            self._rng = np.random.default_rng(sched_seed)
+            x, _ = self.task_env.reset(seed=task_seed)
+            self._seeded = True
+        else:
+            x, _ = self.task_env.reset()
         self.schedule.reset(self._rng)
         self.agents = list(ROLES)
         self.rewards = {a: 0.0 for a in ROLES}
@@ -189,7 +195,7 @@ class ArenaEnv(AECEnv):
             return
         if action is None:
             raise ArenaActionError(f"agent {agent!r} passed action None on a live step; pass an array")
-        act = np.asarray(action, dtype=np.float64)
+        act = np.array(action, dtype=np.float64)  # a copy: the victim's is clipped in place and kept
         self._cumulative_rewards[agent] = 0.0
         if agent == "attacker":
             self._attacker_turn(act)
@@ -212,8 +218,9 @@ class ArenaEnv(AECEnv):
         check_finite("attacker", act, allow_inf=True)
         if self._allowed:
             perturb(self._x, act, self.spec.eps, self.spec.low, self.spec.high, out=self._xt)
-            # Attacked only if the observation changed (zeros spend no budget).
-            self._attacked = not np.array_equal(self._xt, self._xc)
+            # Attacked only if the observation changed (zeros spend no budget). Compared bytewise: a
+            # fraction of a microsecond against several for array_equal (here -0.0 differs from 0.0).
+            self._attacked = self._xt.tobytes() != self._xc.tobytes()
         else:
             self._xt[:] = self._xc  # dropped: the observation is the (clipped) truth
             self._attacked = False
@@ -234,27 +241,28 @@ class ArenaEnv(AECEnv):
         n, m = spec.obs_dim, spec.act_dim
         act = self._shape_check("victim", act, m)
         check_finite("victim", act)
-        act = np.minimum(np.maximum(act, spec.act_low), spec.act_high)
-        x_next, reward, terminated, _, task_info = self.task_env.step(act.astype(self.action_spaces["victim"].dtype))
+        np.minimum(np.maximum(act, spec.act_low, out=act), spec.act_high, out=act)
+        x_next, reward, terminated, _, task_info = self.task_env.step(act)
         self._t += 1
         truncated = (not terminated) and self._t >= self.T
         self.schedule.record(self._attacked)
-        detected = not np.array_equal(self._victim_obs, self._xt)
         info = {
             "true_obs": self._x.copy(),
             "perturbed_obs": self._xt.copy(),
             "shielded_obs": self._victim_obs.copy(),
             "victim_action": act,
             "attacked": self._attacked,
-            "detected": detected,
+            "detected": self._victim_obs.tobytes() != self._xt.tobytes(),
             "step": self._t - 1,
-            **task_info,
         }
+        info.update(task_info)
         r = float(reward)
-        self.rewards = {"attacker": -r, "shield": r, "victim": r}
-        for a in ROLES:
-            self._cumulative_rewards[a] += self.rewards[a]
-            self.infos[a] = info
+        rewards, cumulative, infos = self.rewards, self._cumulative_rewards, self.infos
+        rewards["attacker"], rewards["shield"], rewards["victim"] = -r, r, r
+        cumulative["attacker"] -= r
+        cumulative["shield"] += r
+        cumulative["victim"] += r
+        infos["attacker"] = infos["shield"] = infos["victim"] = info
         # The shield's memory for the next step: its last output and the victim's last action.
         self._shield_obs[n : 2 * n] = self._victim_obs
         self._shield_obs[2 * n : 2 * n + m] = act
@@ -271,7 +279,7 @@ class ArenaEnv(AECEnv):
         # Rewards come from task steps; the attacker's and shield's turns earn nothing themselves.
         r = self.rewards
         if r["victim"] or r["attacker"] or r["shield"]:
-            self.rewards = {a: 0.0 for a in ROLES}
+            r["attacker"] = r["shield"] = r["victim"] = 0.0
 
     # -- the rest ------------------------------------------------------------------------------------
     def render(self) -> np.ndarray | None:

@@ -85,9 +85,16 @@ def perturb(
     xt = np.add(x, delta, out=out)
     np.minimum(xt, high, out=xt)
     np.maximum(xt, low, out=xt)
+    return _pull_back(xt, x, eps, low, high)
+
+
+def _pull_back(xt: np.ndarray, x: np.ndarray, eps: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     # x + eps can round one ulp past x + eps in exact arithmetic; pull such entries back towards x. An
     # entry on a bound is where the bound won (the truth lies outside the bounds): leave it there.
-    over = (np.abs(xt - x) > eps) & (xt != low) & (xt != high)
+    over = np.abs(xt - x) > eps
+    if not over.any():
+        return xt
+    over &= (xt != low) & (xt != high)
     for _ in range(4):
         if not over.any():
             break

@@ -177,7 +177,11 @@ def _html_table(t: Table) -> str:
 
     head = "".join(f"<th{cls(j)}>{e(h)}</th>" for j, h in enumerate(t.header))
     body = "".join("<tr>" + "".join(f"<td{cls(j)}>{e(c)}</td>" for j, c in enumerate(r)) + "</tr>" for r in t.rows)
-    return f"<table>\n<caption>{e(t.title)}</caption>\n<thead><tr>{head}</tr></thead>\n<tbody>{body}</tbody>\n</table>"
+    # The title goes above the table, not in a <caption>, which a narrow table would wrap to its own width.
+    return (
+        f'<div class="tbl"><p class="ttl">{e(t.title)}</p>\n<table>\n<thead><tr>{head}</tr></thead>\n'
+        f"<tbody>{body}</tbody>\n</table></div>"
+    )
 
 
 _CSS = """
@@ -186,8 +190,9 @@ body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 2e
 h1 { border-bottom: 2px solid #446; padding-bottom: .2em; }
 h2 { margin-top: 2em; border-bottom: 1px solid #ccd; color: #335; }
 section.eps { margin: 1.2em 0 2em; }
-table { border-collapse: collapse; margin: .6em 0 1.4em; font-size: 0.9em; }
-caption { caption-side: top; text-align: left; font-weight: 600; padding: .3em 0; }
+div.tbl { margin: .6em 0 1.4em; }
+p.ttl { font-weight: 600; font-size: 0.9em; margin: 0 0 .3em; }
+table { border-collapse: collapse; font-size: 0.9em; }
 th, td { border: 1px solid #ccd; padding: .2em .6em; text-align: left; }
 th { background: #eef0f6; }
 td.num, th.num { text-align: right; font-variant-numeric: tabular-nums; }

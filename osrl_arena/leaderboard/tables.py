@@ -234,8 +234,9 @@ def section_tables(s: Section, conf: float = 0.95, reps: int = 2000, method: str
 
 
 def ladder_table(ladder: pd.DataFrame) -> Table:
+    other = next((r for r in ladder["role"] if r != "attacker"), "shield")
     return Table(
-        f"OpenSkill ladder (Plackett-Luce), {LADDER_LABEL}: each attack episode is a match, the shield wins "
+        f"OpenSkill ladder (Plackett-Luce), {LADDER_LABEL}: each attack episode is a match, the {other} wins "
         "if its normalised return > 0.5; ordinal = mu - 3 sigma",
         ("rank", "player", "role", "ordinal", "mu", "sigma", "matches", "wins"),
         tuple(
