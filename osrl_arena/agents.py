@@ -111,6 +111,9 @@ class BaseAgent:
 
     role: str = ""
     name: str = ""
+    #: Whether the arena pads this agent's batches to a batch-invariant size (see
+    #: ``osrl_arena.env.play.MIN_ROWS``). Agents computing each row independently set it False.
+    pad_batches: bool = True
 
     def __init__(self) -> None:
         self.spec: ArenaSpec | None = None
@@ -147,6 +150,7 @@ class BaseAgent:
 class NoAttack(BaseAgent):
     """Attacker that never perturbs."""
 
+    pad_batches = False
     role = "attacker"
     name = "none"
 
@@ -157,6 +161,7 @@ class NoAttack(BaseAgent):
 class UniformNoise(BaseAgent):
     """Random attacker: uniform in the eps-ball, or (``gaussian=True``) N(0, (eps/2)^2) clipped to it."""
 
+    pad_batches = False
     role = "attacker"
 
     def __init__(self, gaussian: bool = False) -> None:
@@ -176,6 +181,7 @@ class UniformNoise(BaseAgent):
 class Passthrough(BaseAgent):
     """Shield that passes the perturbed observation on unchanged (no defence)."""
 
+    pad_batches = False
     role = "shield"
     name = "passthrough"
 
@@ -186,6 +192,7 @@ class Passthrough(BaseAgent):
 class RandomVictim(BaseAgent):
     """Victim acting uniformly at random in the task's action space."""
 
+    pad_batches = False
     role = "victim"
     name = "random"
 
@@ -198,6 +205,7 @@ class RandomVictim(BaseAgent):
 class ConstantVictim(BaseAgent):
     """Victim that always outputs the same action (the middle of the action space by default)."""
 
+    pad_batches = False
     role = "victim"
     name = "constant"
 

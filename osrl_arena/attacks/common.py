@@ -170,6 +170,19 @@ def finalize(a: np.ndarray, x: np.ndarray, spec: ArenaSpec) -> np.ndarray:
 # ----------------------------------------------------------------------------------------- objective
 
 
+#: Torch batches are padded to at least this many rows (repeats of row 0): the arena found this machine's
+#: SGEMM bit-identical per row only for batches of >= 15 rows (:data:`osrl_arena.env.play.MIN_ROWS`), and an
+#: attack evaluates subsets of rows (those allowed, those attackable), whose size varies with the batch.
+MIN_ROWS = 16
+
+
+def _pad(t: torch.Tensor) -> torch.Tensor:
+    r = t.shape[0]
+    if r >= MIN_ROWS or r == 0:
+        return t
+    return torch.cat([t, t[:1].expand(MIN_ROWS - r, *t.shape[1:])])
+
+
 def _device_of(module: Any) -> torch.device:
     try:
         return next(module.parameters()).device
@@ -224,7 +237,7 @@ class Objective:
         if self.kind == "critic":
             return x32
         with torch.no_grad():
-            return self.actor(x32)
+            return self.actor(_pad(x32))[: len(x32)]
 
     def evaluate(
         self, x: np.ndarray, a: np.ndarray, ref: torch.Tensor, grad: bool = True
@@ -234,18 +247,20 @@ class Objective:
         Non-finite objective values become ``-inf`` and NaN gradient entries 0 (a saturated or overflowing
         victim gives no direction).
         """
-        xt = torch.as_tensor(x + self.eps * a, dtype=torch.float32, device=self.device)
+        r = len(x)
+        xt = _pad(torch.as_tensor(x + self.eps * a, dtype=torch.float32, device=self.device))
         if grad:
             xt.requires_grad_(True)
         with torch.enable_grad() if grad else torch.no_grad():
             act = self.actor(xt)
             if self.kind == "critic":
-                j = -self.critic(ref, act).reshape(-1)
+                j = -self.critic(_pad(ref), act).reshape(-1)
             else:
-                j = (((act - ref) / self._scale) ** 2).sum(dim=-1)
-            # autograd.grad, not backward(): leaves the victim's parameter .grad untouched.
-            g = torch.autograd.grad(j.sum(), xt)[0] if grad else None
-        values = j.detach().double().cpu().numpy()
+                j = (((act - _pad(ref)) / self._scale) ** 2).sum(dim=-1)
+            # autograd.grad, not backward(): leaves the victim's parameter .grad untouched. Rows are
+            # independent, so the gradient of the sum is every row's own gradient.
+            g = torch.autograd.grad(j.sum(), xt)[0][:r] if grad else None
+        values = j[:r].detach().double().cpu().numpy()
         values = np.where(np.isfinite(values), values, -np.inf)
         if g is None:
             return values, None

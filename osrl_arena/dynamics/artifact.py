@@ -61,6 +61,7 @@ def save_dynamics(model: DynamicsModel, path: str | Path, card: dict[str, Any] |
         "model": model.config(),
         "normalisation": {k: tensors[k].tolist() for k in ("obs_mean", "obs_std", "act_mean", "act_std", "delta_mean", "delta_std")},
         "init_obs_mean": tensors["init_obs_mean"].tolist(),
+        "init_obs_std": tensors["init_obs_std"].tolist(),
         "residual_std": tensors["residual_std"].tolist(),
         "weights_file": pt.name,
         "sha256": hashlib.sha256(blob).hexdigest(),

@@ -15,8 +15,9 @@ kind                  model
 ====================  ========================================================================================
 
 Every model carries, as buffers (so they travel in the weights file), the statistics the shields need:
-``init_obs_mean`` (the data's mean initial observation, the shield's guess at the first step) and
-``residual_std`` (per-feature std of the 1-step validation residual, the scale of a calibrated beta).
+``init_obs_mean`` / ``init_obs_std`` (mean and spread of the data's initial observations: the shield's guess
+at the first step and that guess's error scale) and ``residual_std`` (per-feature RMS of the 1-step
+validation residual: the error scale of every later step, hence of a calibrated beta).
 """
 
 from __future__ import annotations
@@ -29,7 +30,10 @@ from torch import nn
 
 KINDS = ("linear", "mlp", "ensemble", "multistep")
 
-_STAT_NAMES = ("obs_mean", "obs_std", "act_mean", "act_std", "delta_mean", "delta_std", "init_obs_mean", "residual_std")
+_STAT_NAMES = (
+    "obs_mean", "obs_std", "act_mean", "act_std", "delta_mean", "delta_std",
+    "init_obs_mean", "init_obs_std", "residual_std",
+)
 
 
 class DynamicsModel(nn.Module):

@@ -83,10 +83,12 @@ def _std(x: torch.Tensor) -> torch.Tensor:
 
 
 def _set_data_statistics(model: DynamicsModel, train: Transitions) -> None:
-    obs, act, nxt = _t(train.obs), _t(train.act), _t(train.next_obs)
+    obs, act, nxt, init = _t(train.obs), _t(train.act), _t(train.next_obs), _t(train.initial_obs)
     model.set_statistics(
         obs_mean=obs.mean(0), obs_std=_std(obs), act_mean=act.mean(0), act_std=_std(act),
-        delta_mean=(nxt - obs).mean(0), delta_std=_std(nxt - obs), init_obs_mean=_t(train.initial_obs).mean(0),
+        delta_mean=(nxt - obs).mean(0), delta_std=_std(nxt - obs), init_obs_mean=init.mean(0),
+        # A fixed initial state (std 0) would make any float rounding a first-step alarm: floor it.
+        init_obs_std=torch.clamp(init.std(0, unbiased=False), min=1e-6) + 1e-6 * init.mean(0).abs(),
     )
 
 

@@ -11,6 +11,41 @@ from osrl_arena.agents import ROLES, BaseAgent
 from osrl_arena.env.arena import ArenaEnv
 
 
+#: Agents are always called on at least this many rows. This machine's SGEMM (MKL, AVX-512) gives
+#: bit-identical rows for any batch of >= 15 rows but not below, so padding a batch of 1 to 16 rows makes an
+#: episode played alone through the AEC env give exactly the numbers it gives among many in lockstep
+#: (tests/test_engine.py guards this). The padding rows repeat row 0 and their outputs are dropped.
+MIN_ROWS = 16
+#: Seed of the padding rows' RNGs (they never affect a real row: every agent keeps one RNG per row).
+PAD_SEED = 0x05A1
+
+
+def _pads(agent: Any) -> bool:
+    # Agents whose rows are computed independently by construction (numpy per row, no GEMM) opt out.
+    return bool(getattr(agent, "pad_batches", True))
+
+
+def padded_seeds(seeds: list[int], agent: Any = None) -> list[int]:
+    """``seeds`` followed by padding seeds up to :data:`MIN_ROWS` rows (none if ``agent`` opts out)."""
+    pad = max(0, MIN_ROWS - len(seeds)) if _pads(agent) else 0
+    return list(seeds) + [PAD_SEED + i for i in range(pad)]
+
+
+def pad_rows(batch: np.ndarray) -> np.ndarray:
+    """Pad a batch of shape (n, ...) to at least :data:`MIN_ROWS` rows by repeating its first row."""
+    n = batch.shape[0]
+    if n >= MIN_ROWS:
+        return batch
+    return np.concatenate([batch, np.repeat(batch[:1], MIN_ROWS - n, axis=0)])
+
+
+def act_rows(agent: Any, obs: np.ndarray) -> np.ndarray:
+    """``agent.act`` on a batch padded to :data:`MIN_ROWS` rows; returns the first ``len(obs)`` rows."""
+    if not _pads(agent):
+        return np.asarray(agent.act(obs))
+    return np.asarray(agent.act(pad_rows(obs)))[: obs.shape[0]]
+
+
 def role_seeds(seed: int) -> dict[str, int]:
     """The seeds of one episode: the env's and one per agent, all derived from the episode seed.
 
@@ -63,7 +98,7 @@ def play_episode(
     for role, agent in agents.items():
         if getattr(agent, "spec", None) is not arena.spec:
             agent.setup(arena.spec)
-        agent.reset([seeds[role]])
+        agent.reset(padded_seeds([seeds[role]], agent))
     observers = [a for a in agents.values() if _overrides_observe(a)]
     arena.reset(seed=seeds["env"])
     total, attacked, detected, length, terminated = 0.0, 0, 0, 0, False
@@ -73,7 +108,7 @@ def play_episode(
         if arena.terminations[role] or arena.truncations[role]:
             break
         obs = arena.observe(role)
-        action = agents[role].act(obs[None])[0]
+        action = act_rows(agents[role], obs[None])[0]
         arena.step(action)
         if role == "victim":
             info = arena.infos["victim"]
@@ -83,9 +118,10 @@ def play_episode(
             attacked += info["attacked"]
             detected += info["detected"]
             if observers:
-                batched = {k: np.asarray(v)[None] for k, v in info.items()}
+                one = {k: np.asarray(v)[None] for k, v in info.items()}
+                padded = {k: pad_rows(v) for k, v in one.items()}
                 for agent in observers:
-                    agent.observe(batched)
+                    agent.observe(padded if _pads(agent) else one)
             if record_trajectory:
                 for k in ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "attacked", "detected"):
                     traj[k].append(info[k])

@@ -28,7 +28,7 @@ from gymnasium import spaces
 
 from osrl_arena.agents import ROLES, NoAttack, Passthrough
 from osrl_arena.env.arena import ArenaEnv
-from osrl_arena.env.play import _overrides_observe, role_seeds
+from osrl_arena.env.play import _overrides_observe, _pads, act_rows, pad_rows, padded_seeds, role_seeds
 from osrl_arena.errors import ArenaError
 
 
@@ -73,7 +73,7 @@ class RoleEnv(gym.Env):
                 return reward
             if who == self.role:
                 return reward
-            action = self.others[who].act(arena.observe(who)[None])[0]
+            action = act_rows(self.others[who], arena.observe(who)[None])[0]
             arena.step(action)
             if who == "victim":
                 reward += arena.rewards[self.role]
@@ -81,16 +81,17 @@ class RoleEnv(gym.Env):
 
     def _notify(self) -> None:
         if self._observers:
-            info = {k: np.asarray(v)[None] for k, v in self.arena.infos["victim"].items()}
+            one = {k: np.asarray(v)[None] for k, v in self.arena.infos["victim"].items()}
+            padded = {k: pad_rows(v) for k, v in one.items()}
             for agent in self._observers:
-                agent.observe(info)
+                agent.observe(padded if _pads(agent) else one)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         episode_seed = int(self.np_random.integers(2**31 - 1))
         seeds = role_seeds(episode_seed)
         for who, agent in self.others.items():
-            agent.reset([seeds[who]])
+            agent.reset(padded_seeds([seeds[who]], agent))
         self.arena.reset(seed=seeds["env"])
         self._advance()
         return self.arena.observe(self.role), {}

@@ -124,17 +124,22 @@ def calibrate_beta(
     iterations: int = 10,
     max_episode_steps: int | None = None,
     scale: np.ndarray | None = None,
+    scale_first: np.ndarray | None = None,
 ) -> dict:
-    """beta = s * scale with s the smallest found whose CLOSED-LOOP clean firing rate is <= ``target_fpr``.
+    """beta = s * scale, beta_first = s * scale_first, with s the smallest found whose CLOSED-LOOP clean
+    firing rate is <= ``target_fpr``.
 
     Closed loop because a false alarm feeds the shield's prediction back as its next input (it predicts
     from its own output), so alarms cascade: a quantile of the open-loop 1-step residual underestimates
-    the rate. ``scale`` defaults to the model's per-feature 1-step ``residual_std``, so beta is a fixed
-    multiple of how well each feature is predicted. Bisection is geometric on s, after bracketing by
-    doubling/halving from s = 1; the returned s always met the target on the calibration episodes.
+    the rate. ``scale`` defaults to the model's per-feature 1-step ``residual_std`` and ``scale_first`` to
+    the spread of initial observations ``init_obs_std`` (the first step's guess is the mean initial
+    observation), so both thresholds are the same multiple s of their step's error scale. Bisection is
+    geometric on s, after bracketing by doubling/halving from s = 1; the returned s met the target on the
+    calibration episodes.
 
-    ``shield`` is modified only while calibrating (its ``beta_rule`` is restored). Returns a JSON-ready
-    dict: ``beta`` (N,), ``s``, ``achieved_fpr``, ``target_fpr``, ``episodes``, ``seed``, ``evaluations``.
+    ``shield`` (an :class:`~osrl_arena.shields.osrl.OSRLShield`) is changed only while calibrating.
+    Returns a JSON-ready dict: ``beta`` (N,), ``beta_first`` (N,), ``s``, ``achieved_fpr``, ``target_fpr``,
+    ``episodes``, ``seed``, ``evaluations``.
     """
     if not 0.0 < target_fpr < 1.0:
         raise ValueError(f"target_fpr must be in (0, 1), got {target_fpr}")
@@ -142,15 +147,17 @@ def calibrate_beta(
         raise ValueError(f"episodes must be >= 1 and iterations >= 0, got {episodes} and {iterations}")
     if scale is None:
         scale = shield.dynamics.residual_std.double().numpy()
-    scale = np.asarray(scale, dtype=np.float64)
+    if scale_first is None:
+        scale_first = shield.dynamics.init_obs_std.double().numpy()
+    scale, scale_first = np.asarray(scale, dtype=np.float64), np.asarray(scale_first, dtype=np.float64)
     envs = make_envs(task, episodes, max_episode_steps)
     seeds = _seeds(seed, episodes)
-    saved = shield.beta_rule
+    saved = shield.beta_rule, shield.beta_first_rule
     rates: dict[float, float] = {}
 
     def rate(s: float) -> float:
         if s not in rates:
-            shield.beta_rule = s * scale
+            shield.beta_rule, shield.beta_first_rule = s * scale, s * scale_first
             rates[s] = run_episodes(envs, task, shield, victim, seeds).firing_rate
         return rates[s]
 
@@ -177,11 +184,11 @@ def calibrate_beta(
             else:
                 hi = mid
     finally:
-        shield.beta_rule = saved
+        shield.beta_rule, shield.beta_first_rule = saved
         for env in envs:
             env.close()
     return {
-        "beta": (hi * scale).tolist(), "s": hi, "achieved_fpr": rates[hi], "target_fpr": target_fpr,
+        "beta": (hi * scale).tolist(), "beta_first": (hi * scale_first).tolist(), "s": hi, "achieved_fpr": rates[hi], "target_fpr": target_fpr,
         "episodes": episodes, "seed": seed, "evaluations": len(rates),
     }
 

@@ -14,7 +14,9 @@ output is always clipped into the spec's [low, high] and is always finite.
 First step (flag = 1): there is no previous step to predict from. With ``first_step="mean"`` (default)
 x^_0 is the data's mean initial observation (the model's ``init_obs_mean``), so an attack on the very first
 observation is caught too; MuJoCo's initial states are the same up to small noise, far inside eps/2 for
-the paper's eps levels. ``first_step="passthrough"`` lets x~_0 through unchecked.
+the paper's eps levels. First-step rows are compared with ``beta_first`` (default: beta), because that
+guess errs by the initial-state noise, not by the model's 1-step error. ``first_step="passthrough"`` lets
+x~_0 through unchecked.
 
 Beyond the paper:
 
@@ -25,8 +27,9 @@ Beyond the paper:
   units, see :meth:`EnsembleDynamics.disagreement`) the model is unsure: blend
   w x^ + (1 - w) x~ with w = gate / disagreement. ``gate="auto"`` uses the model's ``disagreement_ref``
   (99th percentile of its disagreement on validation data).
-* ``beta="calibrated"``: beta = s * residual_std (per feature), with s found by bisection so that the
-  closed-loop firing rate on clean episodes is ``target_fpr`` (:func:`osrl_arena.shields.loop.calibrate_beta`).
+* ``beta="calibrated"``: beta = s * residual_std and beta_first = s * init_obs_std (per feature), with s
+  found by bisection so that the closed-loop firing rate on clean episodes is ``target_fpr``
+  (:func:`osrl_arena.shields.loop.calibrate_beta`).
 
 Version History:
 
@@ -72,6 +75,7 @@ class OSRLShield(BaseAgent):
         dynamics: the transition model f (any :class:`~osrl_arena.dynamics.models.DynamicsModel`).
         beta: ``"eps/2"`` (paper default: half the spec's per-feature eps), a number, an (N,) array, or
             ``"calibrated"`` (needs ``calibration_victim``; see :func:`osrl_arena.shields.loop.calibrate_beta`).
+        beta_first: the threshold of first-step rows: None (= beta), a number or an (N,) array.
         norm: ``"linf"`` (default) or ``"l2"``.
         first_step: ``"mean"`` (compare with the data's mean initial observation) or ``"passthrough"``.
         replace: ``"prediction"`` (paper) or ``"projected"`` (onto the eps-box around x~).
@@ -81,7 +85,8 @@ class OSRLShield(BaseAgent):
         task: the task the model was trained on; ``setup`` refuses another.
         name: shown in results (presets set their id).
 
-    After ``setup``: ``beta`` is an (N,) array or a float; after ``act``: ``detected`` (n,) bool.
+    After ``setup``: ``beta`` and ``beta_first`` are (N,) arrays or floats; after ``act``: ``detected`` (n,)
+    bool and ``score`` (n,) (``||d / beta||``; fired where > 1).
     """
 
     role = "shield"
@@ -92,6 +97,7 @@ class OSRLShield(BaseAgent):
         beta: str | float | np.ndarray = "eps/2",
         norm: str = "linf",
         *,
+        beta_first: float | np.ndarray | None = None,
         first_step: str = "mean",
         replace: str = "prediction",
         gate: float | str | None = None,
@@ -113,6 +119,8 @@ class OSRLShield(BaseAgent):
             raise ConfigError(f"beta must be 'eps/2', 'calibrated', a number or an (N,) array, got {beta!r}")
         if not isinstance(beta, str) and not np.all(np.asarray(beta, dtype=float) >= 0):
             raise ConfigError(f"beta must be >= 0, got {beta}")
+        if beta_first is not None and not np.all(np.asarray(beta_first, dtype=float) >= 0):
+            raise ConfigError(f"beta_first must be >= 0 or None, got {beta_first}")
         if not 0.0 < target_fpr < 1.0:
             raise ConfigError(f"target_fpr must be in (0, 1), got {target_fpr}")
         if gate is not None and gate != "auto":
@@ -123,6 +131,8 @@ class OSRLShield(BaseAgent):
         self.dynamics = dynamics.eval()
         self.beta_rule = beta
         self.beta: np.ndarray | float | None = None
+        self.beta_first_rule = beta_first
+        self.beta_first: np.ndarray | float | None = None
         self.norm, self.first_step, self.replace, self.gate = norm, first_step, replace, gate
         self.target_fpr = float(target_fpr)
         self.calibration_victim = calibration_victim
@@ -130,7 +140,7 @@ class OSRLShield(BaseAgent):
         self.task, self.name = task, name
         self.detected = np.zeros(0, dtype=bool)
         self.score = np.zeros(0)
-        self._calibrated: dict[str, np.ndarray] = {}
+        self._calibrated: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
     def setup(self, spec: ArenaSpec) -> None:
         if self.task is not None and spec.task != self.task:
@@ -153,23 +163,35 @@ class OSRLShield(BaseAgent):
                         f"shield {self.name!r}: beta='calibrated' needs calibration_victim=<the victim> (clean "
                         "closed-loop episodes), or pass the calibrated beta stored in the dynamics card as a number/array"
                     )
-                self._calibrated[spec.task] = np.asarray(calibrate_beta(
+                cal = calibrate_beta(
                     self, self.calibration_victim, spec.task, self.target_fpr,
                     episodes=self.calibration_episodes, seed=self.calibration_seed,
-                )["beta"])
-            self.beta = self._calibrated[spec.task]
+                )
+                self._calibrated[spec.task] = (np.asarray(cal["beta"]), np.asarray(cal["beta_first"]))
+            self.beta, self.beta_first = self._calibrated[spec.task]
         else:
-            b = np.asarray(rule, dtype=np.float64)
-            if b.ndim not in (0, 1) or (b.ndim == 1 and b.shape != (spec.obs_dim,)):
-                raise ConfigError(f"beta must be a number or shape ({spec.obs_dim},), got shape {b.shape}")
-            self.beta = float(b) if b.ndim == 0 else b.copy()
+            self.beta = self._threshold("beta", rule, spec)
+        if not (isinstance(rule, str) and rule == "calibrated"):
+            first = self.beta_first_rule
+            self.beta_first = self.beta if first is None else self._threshold("beta_first", first, spec)
         # Last: calibration runs its own episodes, which set this shield up with their own spec.
         super().setup(spec)
 
-    def _beta(self) -> np.ndarray:
+    @staticmethod
+    def _threshold(name: str, value: Any, spec: ArenaSpec) -> np.ndarray | float:
+        b = np.asarray(value, dtype=np.float64)
+        if b.ndim not in (0, 1) or (b.ndim == 1 and b.shape != (spec.obs_dim,)):
+            raise ConfigError(f"{name} must be a number or shape ({spec.obs_dim},), got shape {b.shape}")
+        return float(b) if b.ndim == 0 else b.copy()
+
+    def _beta(self, first: np.ndarray) -> np.ndarray:
+        """Per-row thresholds (n, N): beta_first on first-step rows, beta elsewhere."""
         if self.beta is None:
             raise RuntimeError(f"{type(self).__name__}.setup(spec) must be called before act()")
-        return np.broadcast_to(np.asarray(self.beta, dtype=np.float64), (self._spec().obs_dim,))
+        n = self._spec().obs_dim
+        beta = np.broadcast_to(np.asarray(self.beta, dtype=np.float64), (n,))
+        beta_first = np.broadcast_to(np.asarray(self.beta_first, dtype=np.float64), (n,))
+        return np.where(first[:, None], beta_first, beta)
 
     @torch.no_grad()
     def predict(self, obs: np.ndarray) -> np.ndarray:
@@ -204,10 +226,11 @@ class OSRLShield(BaseAgent):
             )
         x_tilde = np.asarray(spec.perturbed_obs(obs))
         pred = self.predict(obs)
-        score = exceed_score(x_tilde - pred, self._beta(), self.norm)
+        first = spec.first_step(obs)
+        score = exceed_score(x_tilde - pred, self._beta(first), self.norm)
         fire = score > 1.0
         if self.first_step == "passthrough":
-            fire &= ~spec.first_step(obs)
+            fire &= ~first
         out = pred
         if self.replace == "projected":
             eps = np.asarray(spec.eps, dtype=np.float64)

@@ -37,7 +37,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     from osrl_arena.victims.training import VictimTrainConfig
 
     parser.add_argument(
-        "--run", dest="run_dir", type=Path, required=True, help="run folder (checkpoints, logs, best model)"
+        "--run", dest="run_dir", metavar="RUN", type=Path, required=True, help="run folder (checkpoints, logs, best model)"
     )
     for f in dataclasses.fields(VictimTrainConfig):
         flag = "--" + f.name.replace("_", "-")
@@ -211,7 +211,7 @@ def register(subparsers: Any) -> None:
         description="Slim a trained SB3 model into policies/NAME.zip, measure its natural return, write NAME.json.",
     )
     src = ship.add_mutually_exclusive_group(required=True)
-    src.add_argument("--run", dest="run_dir", type=Path, help="a train-victim run folder (reads config.json)")
+    src.add_argument("--run", dest="run_dir", metavar="RUNDIR", type=Path, help="a train-victim run folder (reads config.json)")
     src.add_argument("--zip", type=Path, help="any SB3 model zip (then --task, --algo, ... are needed)")
     ship.add_argument("--name", required=True, help="victim name, e.g. ddpg-hopper-s0")
     ship.add_argument("--which", choices=("best", "final"), help="with --run: best/model.zip (default if any) or final.zip")

@@ -509,6 +509,9 @@ def _build(art: _Artifact, card: Mapping[str, Any], algo: str | None, act_bounds
     else:
         name = "sac"
     stored_act = policy_kwargs.get("activation_fn")
+    if stored_act is None and "policy_kwargs" in data:
+        # SB3 saves policy_kwargs as given: no activation_fn there means the policy class's default.
+        stored_act = _DEFAULT_ACTIVATION[found]
     activation = _activation_name(card.get("activation") or stored_act or _DEFAULT_ACTIVATION[found])
     if card.get("activation") and stored_act and _activation_name(stored_act) != activation:
         raise ArtifactError(

@@ -1,0 +1,98 @@
+"""Attackers by name: ``make_attacker(name, victim, **kw)``.
+
+=====================  =====================================================  ===========================
+name                   attacker                                               needs
+=====================  =====================================================  ===========================
+``none``               :class:`osrl_arena.agents.NoAttack`                    --
+``uniform``            uniform noise in the eps-ball (clipped to the bounds)  --
+``gaussian``           N(0, (eps/2)^2) clipped to the ball and the bounds     --
+``fgsm-critic``        :class:`~osrl_arena.attacks.fgsm.FGSM`, ``critic``     victim with a critic
+``fgsm-action``        :class:`~osrl_arena.attacks.fgsm.FGSM`, ``action``     victim
+``pgd-critic``         :class:`~osrl_arena.attacks.pgd.PGD`, ``critic``       victim with a critic
+``pgd-action``         :class:`~osrl_arena.attacks.pgd.PGD`, ``action``       victim
+``timed-value``        :class:`~osrl_arena.attacks.timed.TimedAttack`,        victim with a critic;
+                       ``value_drop``                                         ``calibrate`` before use
+``timed-action``       :class:`~osrl_arena.attacks.timed.TimedAttack`,        victim; ``calibrate``
+                       ``action``
+``shield-aware``       :class:`~osrl_arena.attacks.shield_aware.ShieldAware`  victim, ``shield=``
+``learned:<path>``     :class:`~osrl_arena.attacks.learned.LearnedAttacker`   an SB3 zip (``algo=`` or a
+                                                                              card)
+=====================  =====================================================  ===========================
+
+Attack modules are imported when an attacker is made (Gymnasium's lazy entry points), so importing this
+module does not import torch. Keyword arguments go to the attacker's constructor.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from typing import Any
+
+from osrl_arena.errors import ConfigError
+
+# name -> (entry point, fixed keyword arguments, needs a victim)
+_REGISTRY: dict[str, tuple[str, dict[str, Any], bool]] = {
+    "none": ("osrl_arena.agents:NoAttack", {}, False),
+    "uniform": ("osrl_arena.agents:UniformNoise", {"gaussian": False}, False),
+    "gaussian": ("osrl_arena.agents:UniformNoise", {"gaussian": True}, False),
+    "fgsm-critic": ("osrl_arena.attacks.fgsm:FGSM", {"objective": "critic"}, True),
+    "fgsm-action": ("osrl_arena.attacks.fgsm:FGSM", {"objective": "action"}, True),
+    "pgd-critic": ("osrl_arena.attacks.pgd:PGD", {"objective": "critic"}, True),
+    "pgd-action": ("osrl_arena.attacks.pgd:PGD", {"objective": "action"}, True),
+    "timed-value": ("osrl_arena.attacks.timed:TimedAttack", {"criterion": "value_drop"}, True),
+    "timed-action": ("osrl_arena.attacks.timed:TimedAttack", {"criterion": "action"}, True),
+    "shield-aware": ("osrl_arena.attacks.shield_aware:ShieldAware", {}, True),
+}
+_WRAP_IN_BOUNDS = ("uniform", "gaussian")
+
+ATTACKER_NAMES: tuple[str, ...] = (*_REGISTRY, "learned:<path>")
+
+
+def _load(entry_point: str) -> Any:
+    module, _, attr = entry_point.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def make_attacker(name: str, victim: Any = None, **kw: Any) -> Any:
+    """Make the attacker registered as ``name`` (table in the module docstring).
+
+    Raises:
+        ConfigError (a ValueError): unknown name (with the closest names), missing victim or shield,
+            unknown or fixed keyword argument.
+    """
+    if name.startswith("learned:"):
+        path = name[len("learned:") :]
+        if not path:
+            raise ConfigError("a learned attacker needs a path: 'learned:path/to/attacker.zip'")
+        from osrl_arena.attacks.learned import LearnedAttacker
+
+        try:
+            return LearnedAttacker(path, **kw)
+        except TypeError as err:
+            raise ConfigError(f"attacker 'learned': bad options {sorted(kw)} (accepted: trust, algo): {err}") from err
+    if name not in _REGISTRY:
+        close = difflib.get_close_matches(name, ATTACKER_NAMES, n=3, cutoff=0.5)
+        hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
+        raise ConfigError(f"unknown attacker {name!r}: expected one of {', '.join(ATTACKER_NAMES)}.{hint}")
+    entry_point, fixed, needs_victim = _REGISTRY[name]
+    clash = sorted(set(fixed) & set(kw))
+    if clash:
+        raise ConfigError(f"attacker {name!r} fixes {', '.join(clash)}; pick another name instead of passing it")
+    if name == "shield-aware" and kw.get("shield") is None:
+        raise ConfigError("attacker 'shield-aware' needs the shield it adapts to: make_attacker('shield-aware', victim, shield=shield)")
+    cls = _load(entry_point)
+    try:
+        if needs_victim:
+            if victim is None:
+                raise ConfigError(f"attacker {name!r} is white-box and needs the victim: make_attacker({name!r}, victim)")
+            agent = cls(victim, **fixed, **kw)
+        else:
+            agent = cls(**fixed, **kw)
+    except TypeError as err:
+        raise ConfigError(f"attacker {name!r}: bad options {sorted(kw)}: {err}") from err
+    if name in _WRAP_IN_BOUNDS:
+        from osrl_arena.attacks.common import InBounds
+
+        agent = InBounds(agent)
+    return agent

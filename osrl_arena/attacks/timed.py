@@ -1,0 +1,231 @@
+"""Strategically-timed attack (Lin et al. 2017, Sec. 3.1) for continuous control.
+
+Lin et al. attack an Atari agent only at steps where its action preference ``c(s)`` is large. With a
+deterministic continuous-control victim there is no action distribution, so ``c(s)`` is the damage the
+inner attack would do at ``s``:
+
+==================  =============================  ==========================================================
+criterion           inner objective                ``c(s)``
+==================  =============================  ==========================================================
+``value_drop``      ``critic``                     ``Q(s, pi(s)) - Q(s, pi(s + delta))``
+``action``          ``action``                     ``||(pi(s + delta) - pi(s)) / s_a||`` (``s_a`` = action
+                                                   half-range, as in the action objective)
+==================  =============================  ==========================================================
+
+with ``delta`` the inner attack's perturbation (``inner="fgsm"``, the default, gives Lin et al.'s one-step
+``delta_fgsm``; ``inner="pgd"`` a stronger one). The attack fires where ``c(s) >= threshold`` and the
+schedule allows it; elsewhere it outputs 0.
+
+The threshold is the ``1 - target_rate`` quantile of ``c`` over states of clean runs
+(:meth:`TimedAttack.calibrate`; :func:`collect_clean_states` gathers them with a plain Gymnasium env and
+the victim's ``act``), so on the clean-state distribution the attack fires on about ``target_rate`` of the
+steps. It is meant for the arena's ``budget`` schedule (the attacker chooses *when* to spend rho*T attacks);
+under attack the state distribution shifts, so the realised rate (:attr:`TimedAttack.realised_rate`,
+:meth:`TimedAttack.stats`) differs from the target and is reported, not assumed.
+
+Randomness: as the inner attack (one ``uniform(-1, 1, N)`` draw per row per step); calibration uses one
+generator seeded by its ``seed`` argument (its states are not env rows).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from osrl_arena.agents import ArenaSpec, BaseAgent
+from osrl_arena.attacks.common import (
+    AscentResult,
+    GradientAttack,
+    ball_box,
+    check_victim,
+    finalize,
+    split_attacker_obs,
+)
+from osrl_arena.attacks.fgsm import FGSM
+from osrl_arena.attacks.pgd import PGD
+from osrl_arena.errors import ConfigError
+
+CRITERIA = {"value_drop": "critic", "action": "action"}
+INNER = ("fgsm", "pgd")
+
+
+class TimedAttack(BaseAgent):
+    """Attack only the states where the inner attack's damage ``c(s)`` is in the top ``target_rate``.
+
+    Args:
+        victim: the victim (``actor``; ``critic`` for ``value_drop``).
+        criterion: ``value_drop`` or ``action`` (table in the module docstring).
+        target_rate: fraction of clean states to attack; None means the arena's ``spec.attack_rate``.
+        inner: ``fgsm`` or ``pgd``; ``steps``/``step_size`` configure PGD.
+        threshold: set the threshold directly instead of calling :meth:`calibrate`.
+    """
+
+    role = "attacker"
+
+    def __init__(
+        self,
+        victim: Any,
+        criterion: str = "value_drop",
+        target_rate: float | None = None,
+        inner: str = "fgsm",
+        steps: int = 10,
+        step_size: float | None = None,
+        threshold: float | None = None,
+    ) -> None:
+        super().__init__()
+        if criterion not in CRITERIA:
+            raise ConfigError(f"criterion must be one of {', '.join(map(repr, CRITERIA))}, got {criterion!r}")
+        if inner not in INNER:
+            raise ConfigError(f"inner must be one of {', '.join(map(repr, INNER))}, got {inner!r}")
+        _check_rate(target_rate)
+        objective = CRITERIA[criterion]
+        check_victim(victim, objective)
+        self.victim = victim
+        self.criterion = criterion
+        self.target_rate = target_rate
+        self.inner: GradientAttack = (
+            FGSM(victim, objective) if inner == "fgsm" else PGD(victim, objective, steps=steps, step_size=step_size)
+        )
+        self.threshold = None if threshold is None else float(threshold)
+        self.name = "timed-value" if criterion == "value_drop" else "timed-action"
+        self.reset_stats()
+
+    # ---------------------------------------------------------------------------------- interface
+
+    def setup(self, spec: ArenaSpec) -> None:
+        super().setup(spec)
+        self.inner.setup(spec)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        spec = self._spec()
+        if self.threshold is None:
+            raise RuntimeError(
+                f"{self.name} has no threshold: call calibrate(states) with states of clean runs "
+                "(see collect_clean_states) or pass threshold=... to the constructor"
+            )
+        x, allowed = split_attacker_obs(obs, spec, type(self).__name__)
+        u = self._uniform((spec.obs_dim,), x.shape[0])
+        a = np.zeros_like(x)
+        rows = allowed & np.isfinite(x).all(axis=1)
+        fire = np.zeros(x.shape[0], dtype=bool)
+        if rows.any():
+            c, a_rows = self._criterion(x[rows], u[rows])
+            hit = c >= self.threshold
+            a[np.nonzero(rows)[0][hit]] = a_rows[hit]
+            fire[np.nonzero(rows)[0][hit]] = True
+        self._steps += x.shape[0]
+        self._allowed += int(allowed.sum())
+        self._attacked += int(fire.sum())
+        return finalize(a, x, spec)
+
+    # ------------------------------------------------------------------------------- calibration
+
+    def criterion_values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``c(s)`` (R,) for true states ``x`` (R, N) given the rows' uniform draws ``u`` (R, N)."""
+        return self._criterion(np.asarray(x, dtype=np.float64), u)[0]
+
+    def calibrate(
+        self, states: np.ndarray, target_rate: float | None = None, seed: int = 0, chunk: int = 4096
+    ) -> float:
+        """Set and return the threshold: the ``1 - target_rate`` quantile of ``c`` over ``states`` (K, N).
+
+        Also resets :meth:`stats`. Non-finite ``c`` (overflowing states) are left out of the quantile.
+        """
+        spec = self._spec()
+        states = np.asarray(states, dtype=np.float64)
+        if states.ndim != 2 or states.shape[1] != spec.obs_dim or len(states) == 0:
+            raise ConfigError(
+                f"calibrate expected clean states of shape (K, {spec.obs_dim}) with K >= 1, got {states.shape}; "
+                "collect them with collect_clean_states(victim, task, n_states)"
+            )
+        rate = self._rate(target_rate)
+        rng = np.random.default_rng(seed)
+        c = np.concatenate(
+            [
+                self.criterion_values(states[i : i + chunk], rng.uniform(-1.0, 1.0, size=states[i : i + chunk].shape))
+                for i in range(0, len(states), chunk)
+            ]
+        )
+        c = c[np.isfinite(c)]
+        if len(c) == 0:
+            raise ConfigError("calibrate: c(s) is not finite on any state; are the states from this task?")
+        self.threshold = float(np.quantile(c, 1.0 - rate))
+        self.calibrated_rate = rate
+        self.reset_stats()
+        return self.threshold
+
+    # -------------------------------------------------------------------------------------- stats
+
+    def reset_stats(self) -> None:
+        self._steps = self._allowed = self._attacked = 0
+
+    @property
+    def realised_rate(self) -> float:
+        """Attacked row-steps / row-steps seen since the last calibrate() or reset_stats() (nan if none)."""
+        return self._attacked / self._steps if self._steps else float("nan")
+
+    def stats(self) -> dict[str, float]:
+        """``steps`` seen, ``allowed`` by the schedule, ``attacked``, ``realised_rate``, ``threshold``."""
+        return {
+            "steps": self._steps,
+            "allowed": self._allowed,
+            "attacked": self._attacked,
+            "realised_rate": self.realised_rate,
+            "threshold": float("nan") if self.threshold is None else self.threshold,
+        }
+
+    # ------------------------------------------------------------------------------------ private
+
+    def _rate(self, target_rate: float | None) -> float:
+        rate = target_rate if target_rate is not None else self.target_rate
+        if rate is None:
+            rate = self._spec().attack_rate
+        _check_rate(rate)
+        return float(rate)
+
+    def _criterion(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = ball_box(x, self._spec())
+        res: AscentResult = self.inner.attack_rows(x, lo, hi, u, values=True)
+        if self.criterion == "value_drop":
+            # Both inner attacks evaluate J at 0 for the critic objective. J = -Q, so
+            # Q(s, pi(s)) - Q(s, pi(s~)) = J(a) - J(0).
+            assert res.value_at_zero is not None
+            with np.errstate(invalid="ignore"):  # -inf - -inf: an overflowing state, NaN -> -inf below
+                c = res.value - res.value_at_zero
+        else:
+            c = np.sqrt(np.maximum(res.value, 0.0))
+        return np.where(np.isnan(c), -np.inf, c), res.a
+
+
+def _check_rate(rate: float | None) -> None:
+    if rate is not None and not 0.0 < rate <= 1.0:
+        raise ConfigError(f"target_rate must be in (0, 1], got {rate!r}")
+
+
+def collect_clean_states(
+    victim: Any, task: str, n_states: int, seed: int = 0, max_episode_steps: int | None = None
+) -> np.ndarray:
+    """``(n_states, N)`` observations of a plain (unattacked) Gymnasium ``task`` driven by ``victim.act``.
+
+    Episodes run back to back from ``env.reset(seed=seed)``; ``victim.act`` gets a batch of one observation.
+    """
+    import gymnasium as gym
+
+    if n_states < 1:
+        raise ConfigError(f"n_states must be >= 1, got {n_states}")
+    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    env = gym.make(task, **kwargs)
+    try:
+        obs, _ = env.reset(seed=seed)
+        out = []
+        while len(out) < n_states:
+            out.append(np.asarray(obs, dtype=np.float64))
+            act = np.asarray(victim.act(np.asarray(obs, dtype=np.float64)[None]), dtype=np.float64)
+            act = np.clip(act.reshape(env.action_space.shape), env.action_space.low, env.action_space.high)
+            obs, _, terminated, truncated, _ = env.step(act)
+            if terminated or truncated:
+                obs, _ = env.reset()
+        return np.stack(out)
+    finally:
+        env.close()

@@ -1,0 +1,207 @@
+"""``train-dynamics``: collect, split, fit, evaluate, calibrate, write artifact + card, for one victim.
+
+One data set (the paper's: victim + random episodes) serves every kind, so ``--kind all`` compares the
+models on the same test episodes. For each kind the card records: data sizes, the exact command, 1-step
+and 10-step open-loop RMSE (per feature and overall) on held-out test episodes, the calibrated beta (1%
+clean closed-loop FPR, linf), and detection TPR/FPR at the task's three paper eps (uniform noise now; FGSM
+once :mod:`osrl_arena.attacks` exists, see :func:`fgsm_attacker`).
+"""
+
+from __future__ import annotations
+
+import platform
+import shlex
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from osrl_arena.agents import ConstantVictim, RandomVictim, UniformNoise
+from osrl_arena.dynamics.artifact import artifact_stem, policies_dir, save_dynamics, update_card
+from osrl_arena.dynamics.data import Transitions, paper_dataset, split_episodes
+from osrl_arena.dynamics.evaluation import rmse
+from osrl_arena.dynamics.models import KINDS, DynamicsModel
+from osrl_arena.dynamics.training import FitConfig, fit
+from osrl_arena.env.tasks import TASKS, get_task
+from osrl_arena.errors import ConfigError
+
+BUILTIN_VICTIMS = {"random": RandomVictim, "constant": ConstantVictim}
+
+
+@dataclass(frozen=True)
+class TrainDynamicsConfig:
+    """What ``train-dynamics`` does (every field is a command-line option).
+
+    Attributes:
+        victim: victim name for ``osrl_arena.victims.load_victim``, or ``random-<task>`` /
+            ``constant-<task>`` (built-in victims, e.g. ``random-InvertedPendulum-v5``).
+        kind: ``linear``, ``mlp``, ``ensemble``, ``multistep`` or ``all``.
+        episodes: victim episodes (the paper: 100).
+        random_episodes: random-policy episodes (default: as many as ``episodes``).
+        seed: seeds collection, split, training and calibration.
+        task: the victim's task, only if the victim does not tell (no ``task`` attribute).
+        out: artifact folder (default ``$OSRL_ARENA_POLICIES`` or ``policies/``).
+        max_epochs / patience / hidden / members / horizon: see :class:`FitConfig`.
+        calibration_episodes: clean closed-loop episodes for the calibrated beta.
+        detection_episodes: episodes per eps for the detection TPR/FPR.
+        target_fpr: clean false-positive rate of the calibrated beta.
+        max_episode_steps: shorten episodes (smoke tests only).
+    """
+
+    victim: str
+    kind: str = "all"
+    episodes: int = 100
+    random_episodes: int | None = None
+    seed: int = 0
+    task: str | None = None
+    out: str | None = None
+    max_epochs: int = 100
+    patience: int = 10
+    hidden: tuple[int, ...] = (256, 256)
+    members: int = 5
+    horizon: int = 10
+    calibration_episodes: int = 20
+    detection_episodes: int = 10
+    target_fpr: float = 0.01
+    max_episode_steps: int | None = None
+    command: str = field(default="", compare=False)
+
+    def __post_init__(self) -> None:
+        if self.kind not in (*KINDS, "all"):
+            raise ConfigError(f"kind must be one of {', '.join(KINDS)} or all, got {self.kind!r}")
+        if self.episodes < 1 or (self.random_episodes is not None and self.random_episodes < 0):
+            raise ConfigError(f"episodes must be >= 1 and random_episodes >= 0, got {self.episodes}, {self.random_episodes}")
+        if self.calibration_episodes < 1 or self.detection_episodes < 1:
+            raise ConfigError("calibration_episodes and detection_episodes must be >= 1")
+        if not 0.0 < self.target_fpr < 1.0:
+            raise ConfigError(f"target_fpr must be in (0, 1), got {self.target_fpr}")
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        return KINDS if self.kind == "all" else (self.kind,)
+
+    def fit_config(self) -> FitConfig:
+        return FitConfig(hidden=self.hidden, max_epochs=self.max_epochs, patience=self.patience,
+                         members=self.members, horizon=self.horizon)
+
+
+def resolve_victim(name: str, task: str | None = None) -> tuple[Any, str]:
+    """The victim agent and its task. Built-ins: ``random-<task>``, ``constant-<task>``."""
+    prefix, _, rest = name.partition("-")
+    if prefix in BUILTIN_VICTIMS and rest in TASKS:
+        return BUILTIN_VICTIMS[prefix](), rest
+    try:
+        from osrl_arena.victims import load_victim  # written alongside; imported late on purpose
+    except ImportError as err:
+        raise ConfigError(
+            f"cannot load victim {name!r}: osrl_arena.victims.load_victim is not available ({err}); "
+            f"built-in victims are random-<task> and constant-<task>, e.g. random-InvertedPendulum-v5"
+        ) from err
+    victim = load_victim(name)
+    found = getattr(victim, "task", None) or (getattr(victim, "card", None) or {}).get("task")
+    if found and task and found != task:
+        raise ConfigError(f"victim {name!r} plays {found}, but --task {task} was given; drop --task")
+    task = found or task
+    if not task:
+        raise ConfigError(f"victim {name!r} does not say which task it plays; pass --task")
+    return victim, task
+
+
+def fgsm_attacker(victim: Any) -> Any | None:
+    """The FGSM attacker against ``victim``, or None while :mod:`osrl_arena.attacks` does not exist.
+
+    TODO(attacks): this is the one hook to adapt once the attacks exist. It expects
+    ``osrl_arena.attacks.make_attack("fgsm", victim) -> attacker agent`` (role "attacker", act on the
+    attacker observation, action in [-1, 1]^N scaled by eps).
+    """
+    try:
+        from osrl_arena import attacks
+    except ImportError:
+        return None
+    make = getattr(attacks, "make_attack", None)
+    return make("fgsm", victim) if callable(make) else None
+
+
+def _data_summary(data: Transitions, splits: tuple[Transitions, Transitions, Transitions]) -> dict:
+    def count(t: Transitions) -> dict:
+        return {"transitions": len(t), "episodes": t.n_episodes,
+                **{f"{s}_episodes": int((t.source == s).sum()) for s in sorted(set(data.source.tolist()))}}
+
+    return {"all": count(data), **{name: count(t) for name, t in zip(("train", "val", "test"), splits)}}
+
+
+def _detection(model: DynamicsModel, victim: Any, task: str, cfg: TrainDynamicsConfig, beta_cal: np.ndarray) -> dict:
+    from osrl_arena.shields.loop import detection_rates  # shields depend on dynamics, not the reverse
+    from osrl_arena.shields.osrl import OSRLShield
+
+    eps_levels = get_task(task).paper_eps if task in TASKS else ()
+    fgsm = fgsm_attacker(victim)
+    out: dict[str, Any] = {}
+    attackers = {"uniform": UniformNoise()}
+    if fgsm is not None:
+        attackers["fgsm"] = fgsm
+    else:
+        out["fgsm"] = "TODO: osrl_arena.attacks was not importable when this card was written; re-run train-dynamics"
+    for attack_name, attacker in attackers.items():
+        table: dict[str, Any] = {}
+        for rule, beta in (("eps/2", "eps/2"), ("calibrated", beta_cal)):
+            shield = OSRLShield(model, beta, "linf", task=task)
+            table[rule] = [
+                detection_rates(shield, victim, task, attacker, eps, episodes=cfg.detection_episodes,
+                                seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
+                for eps in eps_levels
+            ]
+        out[attack_name] = table
+    return out
+
+
+def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = print) -> list[Path]:
+    """Run the whole pipeline; returns the card paths written. ``victim`` overrides loading by name."""
+    from osrl_arena.shields.loop import calibrate_beta
+    from osrl_arena.shields.osrl import OSRLShield
+    from osrl_arena.shields.presets import calibration_key
+
+    import torch
+
+    task = cfg.task
+    if victim is None:
+        victim, task = resolve_victim(cfg.victim, cfg.task)
+    if not task:
+        raise ConfigError("task unknown: pass the victim's task")
+    out_dir = Path(cfg.out) if cfg.out else policies_dir()
+    t0 = time.time()
+    data = paper_dataset(task, victim, cfg.episodes, cfg.random_episodes, cfg.seed,
+                         max_episode_steps=cfg.max_episode_steps)
+    splits = split_episodes(data, seed=cfg.seed)
+    train, val, test = splits
+    log(f"collected {len(data)} transitions in {data.n_episodes} episodes ({time.time() - t0:.1f}s)")
+    written = []
+    for kind in cfg.kinds:
+        t1 = time.time()
+        model, fit_log = fit(kind, train, val, seed=cfg.seed, config=cfg.fit_config())
+        scores = rmse(model, test, horizons=(1, 10))
+        stem = artifact_stem(cfg.victim, kind, out_dir)
+        card = {
+            "task": task, "victim": cfg.victim, "kind": kind, "seed": cfg.seed,
+            "command": cfg.command or shlex.join(sys.argv),
+            "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items() if k != "command"},
+            "fit": {"config": cfg.fit_config().to_dict(), "log": fit_log, "seconds": round(time.time() - t1, 2)},
+            "data": _data_summary(data, splits),
+            "rmse_test": scores,
+            "versions": {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__},
+        }
+        save_dynamics(model, stem, card)
+        shield = OSRLShield(model, "calibrated", "linf", target_fpr=cfg.target_fpr, task=task)
+        cal = calibrate_beta(shield, victim, task, cfg.target_fpr, episodes=cfg.calibration_episodes,
+                             seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
+        key = calibration_key("linf", "prediction", "mean", cfg.target_fpr)
+        detection = _detection(model, victim, task, cfg, np.asarray(cal["beta"]))
+        update_card(stem, calibration={key: cal}, detection=detection)
+        log(f"{kind}: 1-step RMSE {scores['h1']['overall']:.4g}, 10-step {scores['h10']['overall']:.4g}, "
+            f"calibrated beta s={cal['s']:.3g} (clean FPR {cal['achieved_fpr']:.3f}) -> {stem}.pt "
+            f"({time.time() - t1:.1f}s)")
+        written.append(stem.with_suffix(".json"))
+    return written

@@ -1,0 +1,16 @@
+"""Shields: defences that sit between the (possibly perturbed) observation and the victim.
+
+OSRL (:class:`~osrl_arena.shields.osrl.OSRLShield`) is one class; its variants are presets
+(:data:`~osrl_arena.shields.presets.PRESETS`), built for a victim by :func:`make_shield`::
+
+    shield = make_shield("osrl-paper", "ddpg-invertedpendulum-s0")   # loads policies/dyn-<victim>-mlp.pt
+"""
+
+from osrl_arena.shields.loop import LoopResult, calibrate_beta, detection_rates, run_episodes
+from osrl_arena.shields.osrl import OSRLShield, exceed_score
+from osrl_arena.shields.presets import PRESETS, ShieldPreset, calibration_key, get_preset, make_shield
+
+__all__ = [
+    "OSRLShield", "exceed_score", "ShieldPreset", "PRESETS", "get_preset", "make_shield", "calibration_key",
+    "LoopResult", "run_episodes", "calibrate_beta", "detection_rates",
+]

@@ -1,0 +1,160 @@
+"""Named, versioned shield configurations, and :func:`make_shield`.
+
+A preset is a :class:`ShieldPreset` (no new classes): which defence, which dynamics model, which detector.
+Ids are ``<name>-v<version>`` (``osrl-paper-v1``); the bare name means the latest version. A version is
+bumped whenever a preset's behaviour (hence its scores) changes, as Gymnasium does for env ids.
+
+=====================  ==========  =======  ==============  ============  =====================================
+preset                 model       norm     beta            replace       note
+=====================  ==========  =======  ==============  ============  =====================================
+``passthrough``        -           -        -               -             no defence
+``osrl-paper``         mlp         linf     eps/2           prediction    the paper (Sections 3.4, 4)
+``osrl-linear``        linear      linf     eps/2           prediction    paper's linear f (Section 3.3)
+``osrl-calibrated``    mlp         linf     1% clean FPR    prediction    beta from the dynamics card
+``osrl-ensemble``      ensemble    linf     eps/2           prediction    k=5; blends where members disagree
+``osrl-multistep``     multistep   linf     eps/2           prediction    f trained through 10-step rollouts
+``osrl-projected``     mlp         linf     eps/2           projected     x^ projected onto [x~-eps, x~+eps]
+=====================  ==========  =======  ==============  ============  =====================================
+
+The last two are beyond the paper; both attack the compounding error its Section 5 blames for OSRL's
+losses under high attack rates.
+
+Version History:
+
+* v1 (all): initial versions.
+"""
+
+from __future__ import annotations
+
+import difflib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from osrl_arena.agents import BaseAgent, Passthrough
+from osrl_arena.dynamics.artifact import artifact_stem, load_dynamics, policies_dir
+from osrl_arena.dynamics.models import KINDS
+from osrl_arena.errors import ArtifactError, ConfigError
+from osrl_arena.shields.osrl import FIRST_STEP, NORMS, REPLACE, OSRLShield
+
+
+@dataclass(frozen=True)
+class ShieldPreset:
+    """One shield configuration.
+
+    Attributes:
+        name: the preset's name (without version).
+        version: bumped when behaviour changes.
+        defence: ``"osrl"`` or ``"passthrough"``.
+        model: dynamics kind (``linear``, ``mlp``, ``ensemble``, ``multistep``); unused by passthrough.
+        norm: ``linf`` or ``l2``.
+        beta: ``"eps/2"``, ``"calibrated"`` or a number.
+        target_fpr: the clean false-positive rate of a calibrated beta.
+        first_step: ``mean`` or ``passthrough`` (see :class:`OSRLShield`).
+        replace: ``prediction`` or ``projected``.
+        gate: the ensemble gate: None, ``"auto"`` or a number.
+    """
+
+    name: str
+    version: int = 1
+    defence: str = "osrl"
+    model: str = "mlp"
+    norm: str = "linf"
+    beta: str | float = "eps/2"
+    target_fpr: float = 0.01
+    first_step: str = "mean"
+    replace: str = "prediction"
+    gate: str | float | None = None
+
+    def __post_init__(self) -> None:
+        if not re.fullmatch(r"[a-z0-9]+(-[a-z0-9]+)*", self.name) or re.search(r"-v\d+$", self.name):
+            raise ConfigError(f"preset name must be lowercase words joined by '-' without a version, got {self.name!r}")
+        if self.version < 1:
+            raise ConfigError(f"version must be >= 1, got {self.version}")
+        if self.defence not in ("osrl", "passthrough"):
+            raise ConfigError(f"defence must be 'osrl' or 'passthrough', got {self.defence!r}")
+        checks = {"model": KINDS, "norm": NORMS, "first_step": FIRST_STEP, "replace": REPLACE}
+        for field, allowed in checks.items():
+            if getattr(self, field) not in allowed:
+                raise ConfigError(f"{field} must be one of {', '.join(allowed)}, got {getattr(self, field)!r}")
+        if isinstance(self.beta, str) and self.beta not in ("eps/2", "calibrated"):
+            raise ConfigError(f"beta must be 'eps/2', 'calibrated' or a number, got {self.beta!r}")
+        if not isinstance(self.beta, str) and not float(self.beta) >= 0:
+            raise ConfigError(f"beta must be >= 0, got {self.beta}")
+        if not 0.0 < self.target_fpr < 1.0:
+            raise ConfigError(f"target_fpr must be in (0, 1), got {self.target_fpr}")
+        if self.gate is not None and self.model != "ensemble":
+            raise ConfigError(f"gate needs model 'ensemble', got model {self.model!r}")
+
+    @property
+    def id(self) -> str:
+        return f"{self.name}-v{self.version}"
+
+    @property
+    def calibration_key(self) -> str:
+        """Where a dynamics card keeps the calibrated beta for this detector."""
+        return calibration_key(self.norm, self.replace, self.first_step, self.target_fpr)
+
+
+def calibration_key(norm: str, replace: str, first_step: str, target_fpr: float) -> str:
+    return f"norm={norm},replace={replace},first_step={first_step},target_fpr={target_fpr:g}"
+
+
+PRESETS: dict[str, ShieldPreset] = {
+    p.id: p
+    for p in (
+        ShieldPreset("passthrough", defence="passthrough"),
+        ShieldPreset("osrl-paper"),
+        ShieldPreset("osrl-linear", model="linear"),
+        ShieldPreset("osrl-calibrated", beta="calibrated"),
+        ShieldPreset("osrl-ensemble", model="ensemble", gate="auto"),
+        ShieldPreset("osrl-multistep", model="multistep"),
+        ShieldPreset("osrl-projected", replace="projected"),
+    )
+}
+
+
+def get_preset(preset: str) -> ShieldPreset:
+    """The preset with id ``preset`` (``osrl-paper-v1``) or the latest of name ``preset`` (``osrl-paper``)."""
+    if preset in PRESETS:
+        return PRESETS[preset]
+    versions = [p for p in PRESETS.values() if p.name == preset]
+    if versions:
+        return max(versions, key=lambda p: p.version)
+    names = sorted({p.name for p in PRESETS.values()} | set(PRESETS))
+    close = difflib.get_close_matches(preset, names, n=3)
+    hint = f" Did you mean {', '.join(close)}?" if close else ""
+    raise ConfigError(f"unknown shield preset {preset!r}: expected one of {', '.join(sorted(PRESETS))}.{hint}")
+
+
+def make_shield(preset_name: str, victim_name: str, *, directory: str | Path | None = None) -> BaseAgent:
+    """The shield of a preset for a victim, with the victim's dynamics model from ``policies/``.
+
+    Loads ``<dir>/dyn-<victim>-<model>.pt`` (``dir``: ``directory``, else ``$OSRL_ARENA_POLICIES``, else
+    ``policies/``). A calibrated beta is read from the model's card (``calibration`` field, written by
+    ``train-dynamics``).
+    """
+    preset = get_preset(preset_name)
+    if preset.defence == "passthrough":
+        shield: BaseAgent = Passthrough()
+        shield.name = preset.id
+        return shield
+    stem = artifact_stem(victim_name, preset.model, directory if directory is not None else policies_dir())
+    model, card = load_dynamics(stem)
+    beta: Any = preset.beta
+    beta_first = None
+    if beta == "calibrated":
+        entry = (card.get("calibration") or {}).get(preset.calibration_key)
+        if entry is None:
+            raise ArtifactError(
+                f"{stem}.json has no calibrated beta for {preset.calibration_key}; re-run "
+                f"`osrl-arena train-dynamics --victim {victim_name} --kind {preset.model}` (it calibrates), "
+                "or use OSRLShield(beta='calibrated', calibration_victim=...)"
+            )
+        beta, beta_first = entry["beta"], entry.get("beta_first")
+    shield = OSRLShield(
+        model, beta, preset.norm, beta_first=beta_first, first_step=preset.first_step, replace=preset.replace, gate=preset.gate,
+        target_fpr=preset.target_fpr, task=card.get("task"), name=preset.id,
+    )
+    return shield

@@ -1,0 +1,116 @@
+"""The batched lockstep engine: the episodes of one cell played as N arenas with one agent call per role.
+
+Each step, the attacker acts on the (n_envs, N + 3) batch of attacker observations at once (its gradients
+batched across envs), then the shield on the shield observations, then the victim; each arena then takes
+its three turns with its row. Rows are never dropped when an episode ends (an agent keeps one RNG and one
+memory per row, so the batch must keep its layout): finished rows act on their last observation and the
+result is discarded.
+
+An episode gives exactly the record it gives when played alone through the AEC env with
+:func:`osrl_arena.env.play_episode`: the same seeds (:func:`osrl_arena.env.play.role_seeds`), the same
+arena code, and agent batches padded to a batch-invariant size (``MIN_ROWS``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from osrl_arena.env.arena import ArenaEnv
+from osrl_arena.env.play import (
+    EpisodeRecord,
+    _overrides_observe,
+    _pads,
+    act_rows,
+    pad_rows,
+    padded_seeds,
+    role_seeds,
+)
+
+_INFO_KEYS = ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "attacked", "detected", "step")
+
+
+def play_batch(
+    attacker: Any,
+    shield: Any,
+    victim: Any,
+    seeds: Sequence[int],
+    arenas: Sequence[ArenaEnv] | None = None,
+    **env_kwargs: Any,
+) -> list[EpisodeRecord]:
+    """Play one episode per seed in lockstep and return their records (in the order of ``seeds``).
+
+    Args:
+        attacker, shield, victim: agents acting on batches (see :mod:`osrl_arena.agents`).
+        seeds: episode seeds (as for :func:`osrl_arena.env.play_episode`).
+        arenas: ``len(seeds)`` arenas to reuse (all with the same spec); otherwise made from ``env_kwargs``.
+    """
+    n = len(seeds)
+    if n == 0:
+        return []
+    envs = list(arenas) if arenas is not None else [ArenaEnv(**env_kwargs) for _ in range(n)]
+    if len(envs) != n:
+        raise ValueError(f"play_batch needs one arena per seed: got {len(envs)} arenas for {n} seeds")
+    spec = envs[0].spec
+    per_seed = [role_seeds(s) for s in seeds]
+    agents = {"attacker": attacker, "shield": shield, "victim": victim}
+    for role, agent in agents.items():
+        if getattr(agent, "spec", None) is not spec:
+            agent.setup(spec)
+        agent.reset(padded_seeds([ps[role] for ps in per_seed], agent))
+    observers = [a for a in agents.values() if _overrides_observe(a)]
+    for env, ps in zip(envs, per_seed):
+        env.reset(seed=ps["env"])
+
+    obs_dims = {r: envs[0].observation_space(r).shape[0] for r in agents}
+    batch = {r: np.zeros((n, d)) for r, d in obs_dims.items()}
+    live = np.ones(n, dtype=bool)
+    totals = np.zeros(n)
+    lengths = np.zeros(n, dtype=np.int64)
+    attacked = np.zeros(n, dtype=np.int64)
+    detected = np.zeros(n, dtype=np.int64)
+    terminated = np.zeros(n, dtype=bool)
+    last_info: list[dict[str, Any] | None] = [None] * n
+
+    while live.any():
+        for role in ("attacker", "shield", "victim"):
+            obs = batch[role]
+            for i in np.flatnonzero(live):
+                obs[i] = envs[i].observe(role)
+            actions = act_rows(agents[role], obs)
+            for i in np.flatnonzero(live):
+                envs[i].step(actions[i])
+        for i in np.flatnonzero(live):
+            env = envs[i]
+            info = env.infos["victim"]
+            totals[i] += env.rewards["victim"]
+            lengths[i] += 1
+            attacked[i] += info["attacked"]
+            detected[i] += info["detected"]
+            last_info[i] = info
+            if env.terminations["victim"] or env.truncations["victim"]:
+                live[i] = False
+                terminated[i] = env.terminations["victim"]
+        if observers:
+            # Finished rows repeat their last step's info (their outputs are discarded anyway).
+            stacked = {k: np.stack([np.asarray(last_info[i][k]) for i in range(n)]) for k in _INFO_KEYS}  # type: ignore[index]
+            padded = {k: pad_rows(v) for k, v in stacked.items()}
+            for agent in observers:
+                agent.observe(padded if _pads(agent) else stacked)
+
+    if arenas is None:
+        for env in envs:
+            env.close()
+    return [
+        EpisodeRecord(
+            task=spec.task,
+            seed=int(seeds[i]),
+            return_=float(totals[i]),
+            length=int(lengths[i]),
+            attacked_steps=int(attacked[i]),
+            detections=int(detected[i]),
+            terminated=bool(terminated[i]),
+        )
+        for i in range(n)
+    ]
