@@ -1,0 +1,275 @@
+"""Tournament configs: a TOML file naming tasks, victims, attackers, shields, eps, attack rates and schedules.
+
+.. code-block:: toml
+
+    name = "quick"
+    episodes = 5          # per cell
+    seed = 0              # episode i of every cell has seed 100_000 * seed + i (common random numbers)
+
+    [[block]]
+    task = "InvertedPendulum-v5"
+    victims = ["ddpg-invertedpendulum"]
+    attackers = ["none", "uniform", "fgsm-critic", "pgd-action", "shield-aware"]
+    shields = ["passthrough", "osrl-paper"]
+    eps = [1.5]           # or "paper": the task's three paper eps levels
+    attack_rates = [0.25, 1.0]
+    schedules = ["bernoulli"]
+    # defenders = [["ddpg-x", "passthrough"], ["sa-ddpg-x", "passthrough"], ["ddpg-x", "osrl-paper"]]
+    #   instead of victims x shields, when only some pairs are wanted (the paper's Table 1)
+    # max_episode_steps = 1000
+
+The grid of a block is the product of its lists. A cell with attack rate 0 (or attacker ``none``) is
+a clean cell: it is played once per (task, victim, shield, eps), as attacker ``none`` with rate 0.
+Everything is validated before any episode runs; each error names its field.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from osrl_arena.env.tasks import get_task
+from osrl_arena.env.threat import SCHEDULES
+from osrl_arena.errors import ArenaError, ConfigError
+
+PRESETS = ("quick", "paper")
+_TOP = {"name": str, "episodes": int, "seed": int, "block": list, "description": str}
+_BLOCK = {
+    "task": str,
+    "victims": list,
+    "attackers": list,
+    "shields": list,
+    "eps": (list, str),
+    "attack_rates": list,
+    "schedules": list,
+    "defenders": list,
+    "max_episode_steps": int,
+    "burst_length": (int, float),
+}
+
+
+@dataclass(frozen=True, order=True)
+class Cell:
+    """One coordinate of the grid: its episodes share everything but their seed."""
+
+    task: str
+    victim: str
+    attacker: str
+    shield: str
+    eps: float
+    attack_rate: float
+    schedule: str
+    max_episode_steps: int = 0  # 0: the task's own limit
+    burst_length: float = 10.0
+
+    @property
+    def key(self) -> str:
+        return (
+            f"{self.task}|{self.victim}|{self.attacker}|{self.shield}|eps={self.eps:g}|rate={self.attack_rate:g}"
+            f"|{self.schedule}|T={self.max_episode_steps}|burst={self.burst_length:g}"
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Tournament:
+    name: str
+    episodes: int
+    seed: int
+    cells: tuple[Cell, ...]
+    source: str = ""
+
+    def episode_seeds(self) -> list[int]:
+        return [100_000 * self.seed + i for i in range(self.episodes)]
+
+
+def _type_name(kind: Any) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    return " or ".join({str: "a string", int: "an integer", float: "a number", list: "a list"}[k] for k in kinds)
+
+
+def _check_type(field: str, value: Any, kind: Any) -> None:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    ok = isinstance(value, kinds) and not (isinstance(value, bool) and bool not in kinds)
+    if float in kinds and isinstance(value, int) and not isinstance(value, bool):
+        ok = True
+    if not ok:
+        raise ConfigError(f"{field}: expected {_type_name(kind)}, got {type(value).__name__} {value!r}")
+
+
+def _str_list(field: str, values: list[Any]) -> list[str]:
+    if not values:
+        raise ConfigError(f"{field}: expected a non-empty list, got []")
+    for i, v in enumerate(values):
+        _check_type(f"{field}[{i}]", v, str)
+    return list(values)
+
+
+def _num_list(field: str, values: list[Any], lo: float, hi: float | None) -> list[float]:
+    if not values:
+        raise ConfigError(f"{field}: expected a non-empty list, got []")
+    out = []
+    for i, v in enumerate(values):
+        _check_type(f"{field}[{i}]", v, (int, float))
+        if not (v >= lo and (hi is None or v <= hi)) or v != v:
+            rng = f">= {lo:g}" if hi is None else f"in [{lo:g}, {hi:g}]"
+            raise ConfigError(f"{field}[{i}]: expected a number {rng}, got {v!r}")
+        out.append(float(v))
+    return out
+
+
+def _check_victim(field: str, name: str, task: str) -> None:
+    import json
+
+    from osrl_arena.victims import policies_dir
+
+    card = policies_dir() / f"{name}.json"
+    if not card.exists() or not (policies_dir() / f"{name}.zip").exists():
+        raise ConfigError(
+            f"{field}: no shipped victim {name!r} ({card} or its .zip is missing); ship one with "
+            "`osrl-arena ship-victim` or pick one of policies/*.json"
+        )
+    card_task = json.loads(card.read_text()).get("task")
+    if card_task != task:
+        raise ConfigError(f"{field}: victim {name!r} was trained on {card_task}, not on this block's task {task}")
+
+
+def _check_attacker(field: str, name: str) -> None:
+    from osrl_arena.attacks.registry import ATTACKER_NAMES
+
+    if name.startswith("learned:"):
+        path = Path(name[len("learned:") :])
+        if not path.exists():
+            raise ConfigError(f"{field}: learned attacker file {str(path)!r} does not exist")
+        return
+    if name not in ATTACKER_NAMES:
+        import difflib
+
+        close = difflib.get_close_matches(name, ATTACKER_NAMES, n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise ConfigError(f"{field}: unknown attacker {name!r}: expected one of {', '.join(ATTACKER_NAMES)}{hint}")
+
+
+def _check_shield(field: str, preset: str, victim: str) -> None:
+    from osrl_arena.shields.presets import get_preset, make_shield
+
+    try:
+        p = get_preset(preset)
+        if p.defence != "passthrough":
+            make_shield(preset, victim)  # loads (and checks) the dynamics artifact
+    except (ArenaError, FileNotFoundError) as err:
+        raise ConfigError(f"{field}: {err}") from err
+
+
+def parse(data: dict[str, Any], source: str = "", check_artifacts: bool = True) -> Tournament:
+    """Validate a parsed TOML document and expand its grid."""
+    for key in data:
+        if key not in _TOP:
+            raise ConfigError(f"{key}: unknown top-level field; expected one of {', '.join(_TOP)}")
+    for key, kind in _TOP.items():
+        if key in data:
+            _check_type(key, data[key], kind)
+    for key in ("name", "block"):
+        if key not in data:
+            raise ConfigError(f"{key}: required field missing")
+    episodes = data.get("episodes", 10)
+    if episodes < 1:
+        raise ConfigError(f"episodes: expected an integer >= 1, got {episodes}")
+    cells: dict[str, Cell] = {}
+    for b, block in enumerate(data["block"]):
+        where = f"block[{b}]"
+        _check_type(where, block, dict)  # type: ignore[arg-type]
+        for key in block:
+            if key not in _BLOCK:
+                raise ConfigError(f"{where}.{key}: unknown field; expected one of {', '.join(_BLOCK)}")
+        for key, kind in _BLOCK.items():
+            if key in block:
+                _check_type(f"{where}.{key}", block[key], kind)
+        for key in ("task", "attackers", "eps", "attack_rates"):
+            if key not in block:
+                raise ConfigError(f"{where}.{key}: required field missing")
+        task = block["task"]
+        try:
+            spec = get_task(task)
+        except ArenaError as err:
+            raise ConfigError(f"{where}.task: {err}") from err
+        if "defenders" in block:
+            if "victims" in block or "shields" in block:
+                raise ConfigError(f"{where}.defenders: give either defenders or victims and shields, not both")
+            pairs = []
+            for i, pair in enumerate(block["defenders"]):
+                if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(x, str) for x in pair)):
+                    raise ConfigError(f"{where}.defenders[{i}]: expected [victim, shield], got {pair!r}")
+                pairs.append((pair[0], pair[1]))
+        else:
+            for key in ("victims", "shields"):
+                if key not in block:
+                    raise ConfigError(f"{where}.{key}: required field missing (or give defenders)")
+            victims = _str_list(f"{where}.victims", block["victims"])
+            shields = _str_list(f"{where}.shields", block["shields"])
+            pairs = [(v, s) for v in victims for s in shields]
+        attackers = _str_list(f"{where}.attackers", block["attackers"])
+        if block["eps"] == "paper":
+            eps_levels = list(spec.paper_eps)
+        elif isinstance(block["eps"], str):
+            raise ConfigError(f"{where}.eps: expected a list of numbers or \"paper\", got {block['eps']!r}")
+        else:
+            eps_levels = _num_list(f"{where}.eps", block["eps"], 0.0, None)
+        rates = _num_list(f"{where}.attack_rates", block["attack_rates"], 0.0, 1.0)
+        schedules = _str_list(f"{where}.schedules", block.get("schedules", ["bernoulli"]))
+        for i, s in enumerate(schedules):
+            if s not in SCHEDULES:
+                raise ConfigError(f"{where}.schedules[{i}]: unknown schedule {s!r}; expected one of {', '.join(SCHEDULES)}")
+        max_steps = block.get("max_episode_steps", 0)
+        if max_steps < 0:
+            raise ConfigError(f"{where}.max_episode_steps: expected an integer >= 1, got {max_steps}")
+        burst = float(block.get("burst_length", 10.0))
+        if burst < 1:
+            raise ConfigError(f"{where}.burst_length: expected a number >= 1, got {burst}")
+        for i, a in enumerate(attackers):
+            _check_attacker(f"{where}.attackers[{i}]", a)
+        if check_artifacts:
+            for i, (v, s) in enumerate(pairs):
+                field = f"{where}.defenders[{i}]" if "defenders" in block else f"{where}.victims"
+                _check_victim(field, v, task)
+                _check_shield(field.replace("victims", "shields") + f" ({v}, {s})", s, v)
+        for v, s in pairs:
+            for e in eps_levels:
+                for a in attackers:
+                    for r in rates:
+                        for sched in schedules:
+                            clean = a == "none" or r == 0.0
+                            cell = Cell(
+                                task, v, "none" if clean else a, s, e, 0.0 if clean else r,
+                                schedules[0] if clean else sched, max_steps, burst,
+                            )
+                            cells.setdefault(cell.key, cell)
+    return Tournament(
+        name=data["name"], episodes=episodes, seed=data.get("seed", 0), cells=tuple(cells.values()), source=source
+    )
+
+
+def load(source: str | Path | None = None, preset: str | None = None, check_artifacts: bool = True) -> Tournament:
+    """Load a tournament from a TOML file or a packaged preset (``quick``, ``paper``)."""
+    if (source is None) == (preset is None):
+        raise ConfigError("give a tournament CONFIG file or --preset NAME (one of them)")
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ConfigError(f"--preset: unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+        text = resources.files("osrl_arena").joinpath("presets", f"{preset}.toml").read_text()
+        where = f"preset {preset}"
+    else:
+        path = Path(source)  # type: ignore[arg-type]
+        if not path.is_file():
+            raise ConfigError(f"config file {str(path)!r} does not exist")
+        text, where = path.read_text(), str(path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{where} is not valid TOML: {err}") from err
+    return parse(data, source=where, check_artifacts=check_artifacts)

@@ -1,0 +1,100 @@
+"""Malformed tournament configs fail before any episode, with one line naming the field, and exit code 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from osrl_arena.errors import ConfigError
+from osrl_arena.tournament.config import load, parse
+
+GOOD = {
+    "name": "t",
+    "episodes": 2,
+    "block": [
+        {
+            "task": "InvertedPendulum-v5",
+            "victims": ["ddpg-invertedpendulum"],
+            "attackers": ["none", "uniform"],
+            "shields": ["passthrough"],
+            "eps": [0.3],
+            "attack_rates": [0.0, 0.5],
+        }
+    ],
+}
+
+
+def _with(**block):
+    data = {**GOOD, "block": [{**GOOD["block"][0], **block}]}
+    return {k: v for k, v in data.items()}
+
+
+def test_good_config_expands_and_collapses_clean_cells():
+    t = parse(GOOD)
+    keys = sorted((c.attacker, c.attack_rate) for c in t.cells)
+    assert keys == [("none", 0.0), ("uniform", 0.5)]  # rate 0 and attacker none are one clean cell
+    assert t.episode_seeds() == [0, 1]
+
+
+def test_paper_eps_levels():
+    t = parse(_with(eps="paper", attackers=["uniform"], attack_rates=[1.0]))
+    assert sorted(c.eps for c in t.cells) == [0.3, 1.5, 5.0]
+
+
+@pytest.mark.parametrize(
+    "block,field",
+    [
+        (dict(attackers=["fgsm-critc"]), "block[0].attackers[0]"),
+        (dict(eps=[-1.0]), "block[0].eps[0]"),
+        (dict(eps=["big"]), "block[0].eps[0]"),
+        (dict(victims=["ddpg-nonexistent"]), "block[0].victims"),
+        (dict(shields=["osrl-papr"]), "block[0].shields"),
+        (dict(task="Hoper-v5"), "block[0].task"),
+        (dict(attack_rates=[1.5]), "block[0].attack_rates[0]"),
+        (dict(schedules=["often"]), "block[0].schedules[0]"),
+        (dict(attackers="uniform"), "block[0].attackers"),
+        (dict(colour="red"), "block[0].colour"),
+        (dict(victims=["ddpg-invertedpendulum"], shields=["passthrough"], defenders=[["a", "b"]]), "block[0].defenders"),
+    ],
+)
+def test_malformed_block_names_the_field(block, field):
+    with pytest.raises(ConfigError) as err:
+        parse(_with(**block))
+    assert str(err.value).startswith(field)
+
+
+@pytest.mark.parametrize("data,field", [({**GOOD, "episodes": "ten"}, "episodes"), ({**GOOD, "episodes": 0}, "episodes"), ({"block": []}, "name")])
+def test_malformed_top_level_names_the_field(data, field):
+    with pytest.raises(ConfigError) as err:
+        parse(data)
+    assert str(err.value).startswith(field)
+
+
+def test_cli_malformed_config_one_line_exit_2_and_no_db(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(textwrap.dedent("""
+        name = "bad"
+        [[block]]
+        task = "InvertedPendulum-v5"
+        victims = ["ddpg-invertedpendulum"]
+        attackers = ["uniform"]
+        shields = ["passthrough"]
+        eps = [-0.5]
+        attack_rates = [0.5]
+    """))
+    db = tmp_path / "r.db"
+    proc = subprocess.run([sys.executable, "-m", "osrl_arena.cli", "tournament", str(cfg), "--db", str(db)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    lines = [l for l in proc.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and "block[0].eps[0]" in lines[0], proc.stderr
+    assert not db.exists()
+
+
+def test_presets_parse():
+    for preset in ("quick", "paper"):
+        t = load(preset=preset, check_artifacts=False)
+        assert t.cells
