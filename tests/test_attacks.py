@@ -16,19 +16,10 @@ from osrl_arena.attacks.fgsm import FGSM
 from osrl_arena.attacks.pgd import PGD
 from osrl_arena.attacks.shield_aware import ShieldAware
 from osrl_arena.attacks.timed import TimedAttack, collect_clean_states
-from osrl_arena.errors import ArenaError, ConfigError
+from osrl_arena.errors import ArenaError, ArtifactError, ConfigError
 
 N, M = 5, 2
 ACT_HIGH = 2.0
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # 2 shared cores: batch MLP calls are faster on one thread, and the result is reproducible.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 # ---------------------------------------------------------------------------------------- fakes
@@ -317,10 +308,19 @@ def test_random_starts_do_not_depend_on_the_batch(name):
     for rows in ([2], [4, 0], [3, 1, 2]):
         part = run(make(name, spec, [seeds[r] for r in rows], victim=flat), spec, x[rows], steps=2)
         np.testing.assert_array_equal(part, full[rows])
-    # With a real victim the rows still only differ by batched-matmul rounding.
-    full = run(make(name, spec, seeds), spec, x, steps=2)
-    part = run(make(name, spec, seeds[1:3]), spec, x[1:3], steps=2)
-    np.testing.assert_allclose(part, full[1:3], atol=1e-5)
+
+
+@pytest.mark.parametrize("name", GRADIENT)
+def test_rows_do_not_depend_on_the_batch(name):
+    # Exact: torch batches are padded to >= 16 rows, for which this machine's SGEMM is bit-identical per
+    # row (osrl_arena.env.play.MIN_ROWS; tests/test_engine.py guards that).
+    spec = make_spec(0.2)
+    x = np.random.default_rng(6).normal(size=(40, N))
+    seeds = list(range(100, 140))
+    full = run(make(name, spec, seeds), spec, x, steps=3)
+    for rows in ([2], [4, 0], list(range(5, 30))):
+        part = run(make(name, spec, [seeds[r] for r in rows]), spec, x[rows], steps=3)
+        np.testing.assert_array_equal(part, full[rows])
 
 
 # -------------------------------------------------------------------------------------- timed
@@ -437,5 +437,127 @@ def test_registry_names_and_errors():
         make_attacker("fgsm-critic", VICTIM, objective="action")
     with pytest.raises(ConfigError, match="bad options"):
         make_attacker("pgd-critic", VICTIM, stpes=3)
-    with pytest.raises(ConfigError, match="sb3"):
-        make_attacker("learned:policies/attacker.zip", VICTIM)
+    with pytest.raises(ArtifactError, match="no such file"):
+        make_attacker("learned:policies/no-such-attacker.zip")
+    with pytest.raises(ConfigError, match="needs a path"):
+        make_attacker("learned:")
+
+
+def test_torch_batches_are_padded_like_the_arena():
+    from osrl_arena.attacks.common import MIN_ROWS
+    from osrl_arena.env.play import MIN_ROWS as ARENA_MIN_ROWS
+
+    assert MIN_ROWS >= ARENA_MIN_ROWS
+
+
+# ---------------------------------------------------------------------------------------- learned
+
+
+def test_learned_attacker_loads_an_sb3_policy_without_unpickling(tmp_path):
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    class RoleView(gym.Env):  # the attacker role view's spaces, for N = 5
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (N + 3,), np.float64)
+        action_space = gym.spaces.Box(-1.0, 1.0, (N,), np.float32)
+
+        def reset(self, seed=None, options=None):
+            return np.zeros(N + 3), {}
+
+        def step(self, action):
+            return np.zeros(N + 3), 0.0, True, False, {}
+
+    model = PPO("MlpPolicy", RoleView(), n_steps=16, batch_size=16, seed=0, policy_kwargs={"net_arch": [8]})
+    with torch.no_grad():
+        model.policy.action_net.bias.fill_(0.3)  # so that clipping and masking show
+    model.save(tmp_path / "attacker.zip")
+    spec = make_spec(0.1, low=-1.0, high=1.0)
+    agent = make_attacker(f"learned:{tmp_path / 'attacker.zip'}", algo="ppo")
+    agent.setup(spec)
+    agent.reset(range(6))
+    x = np.random.default_rng(11).uniform(-1, 1, size=(6, N))
+    obs = attacker_obs(x, allowed=[1, 1, 1, 0, 1, 1])
+    a = agent.act(obs)
+    expected, _ = model.predict(obs, deterministic=True)
+    lo, hi = np.clip((spec.low - x) / spec.eps, -1, 1), np.clip((spec.high - x) / spec.eps, -1, 1)
+    expected = np.clip(expected, lo, hi)
+    expected[3] = 0.0
+    np.testing.assert_allclose(a, expected, atol=1e-6)
+    with pytest.raises(ArtifactError, match="attacker role view"):
+        agent.setup(make_spec(0.1, n=4))
+
+
+# ---------------------------------------------------------------------------- against the real arena
+
+
+def _fit_linear_shield(task: str, beta, norm: str, first_step: str = "mean"):
+    """An OSRLShield whose linear dynamics are fitted by least squares on random-action transitions."""
+    import gymnasium as gym
+
+    from osrl_arena.dynamics.models import LinearDynamics
+    from osrl_arena.shields.osrl import OSRLShield
+
+    env = gym.make(task)
+    g = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    rows, nxt, init = [], [], [obs]
+    for _ in range(3000):
+        act = g.uniform(env.action_space.low, env.action_space.high)
+        new, _, term, trunc, _ = env.step(act)
+        rows.append(np.concatenate([obs, act, [1.0]]))
+        nxt.append(new)
+        obs = new
+        if term or trunc:
+            obs, _ = env.reset()
+            init.append(obs)
+    env.close()
+    coef, *_ = np.linalg.lstsq(np.array(rows), np.array(nxt), rcond=None)
+    n, m = env.observation_space.shape[0], env.action_space.shape[0]
+    model = LinearDynamics(n, m)
+    with torch.no_grad():
+        model.A.copy_(torch.as_tensor(coef[:n].T, dtype=torch.float32))
+        model.B.copy_(torch.as_tensor(coef[n : n + m].T, dtype=torch.float32))
+        model.c.copy_(torch.as_tensor(coef[n + m], dtype=torch.float32))
+    model.set_statistics(init_obs_mean=torch.as_tensor(np.mean(init, axis=0)))
+    return OSRLShield(model, beta=beta, norm=norm, first_step=first_step, task=task)
+
+
+@pytest.mark.parametrize("norm", ["linf", "l2"])
+def test_shield_aware_is_never_detected_by_the_real_osrl_shield(norm):
+    from osrl_arena.env.play import play_episode
+
+    task, eps = "InvertedPendulum-v5", 0.3
+    shield = _fit_linear_shield(task, "eps/2", norm)
+    victim = FakeVictim(n=4, m=1, high=3.0)
+    counts = {}
+    for name in ("shield-aware", "pgd-action"):
+        attacked = detected_when_attacked = 0
+        for seed in range(3):
+            kw = {"shield": shield} if name == "shield-aware" else {}
+            rec = play_episode(
+                make_attacker(name, victim, **kw), shield, victim, seed=seed, task=task, eps=eps,
+                max_episode_steps=60, record_trajectory=True,
+            )
+            tr = rec.trajectory
+            attacked += int(tr["attacked"].sum())
+            detected_when_attacked += int((tr["attacked"] & tr["detected"]).sum())
+        counts[name] = (attacked, detected_when_attacked)
+    assert counts["shield-aware"][0] > 0 and counts["shield-aware"][1] == 0
+    assert counts["pgd-action"][1] > 0  # the shield does catch the unaware attack
+
+
+@pytest.mark.parametrize("name", ["pgd-critic", "shield-aware", "timed-action"])
+def test_lockstep_engine_gives_the_records_of_single_episodes(name):
+    from osrl_arena.env.play import play_episode
+    from osrl_arena.tournament.engine import play_batch
+
+    task = "InvertedPendulum-v5"
+    shield = _fit_linear_shield(task, "eps/2", "linf")
+    victim = FakeVictim(n=4, m=1, high=3.0)
+    kw = {"shield": shield} if name == "shield-aware" else {"threshold": 0.05} if name == "timed-action" else {}
+    env_kw = dict(task=task, eps=0.3, max_episode_steps=40, schedule="budget", attack_rate=0.5)
+    seeds = [3, 1, 4, 1, 5]
+    batch = play_batch(make_attacker(name, victim, **kw), shield, victim, seeds, **env_kw)
+    alone = [play_episode(make_attacker(name, victim, **kw), shield, victim, seed=s, **env_kw) for s in seeds]
+    assert batch == alone
+    assert sum(r.attacked_steps for r in batch) > 0

@@ -18,7 +18,6 @@ attacker policy (N + 3, N) does not have; :meth:`LearnedAttacker.setup` checks t
 from __future__ import annotations
 
 import os
-from typing import Any
 
 import numpy as np
 

@@ -30,7 +30,8 @@ Termination         all agents together, when the task terminates; truncation at
 Arguments of :func:`env`: ``task`` (Gymnasium id), ``eps`` (scalar or per feature), ``eps_unit``
 (``raw`` or ``std`` with ``obs_std``), ``attack_rate`` (rho), ``schedule`` (``bernoulli``, ``burst``,
 ``budget``), ``burst_length``, ``low``/``high`` (bounds of perceived observations; default the task's
-observation space), ``max_episode_steps`` (default the task's), ``render_mode`` (``rgb_array``).
+observation space), ``max_episode_steps`` (default the task's), ``render_mode`` (``rgb_array``),
+``task_kwargs`` (passed to ``gymnasium.make``, e.g. ``{"terminate_when_unhealthy": False}``).
 
 Version History:
     * v0: initial release.
@@ -69,6 +70,7 @@ class ArenaEnv(AECEnv):
         high: float | np.ndarray | None = None,
         max_episode_steps: int | None = None,
         render_mode: str | None = None,
+        task_kwargs: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
         spec = get_task(task)
@@ -77,7 +79,7 @@ class ArenaEnv(AECEnv):
         self.render_mode = render_mode
         # Stepped unwrapped, with the time limit applied here: Gymnasium's wrapper chain costs 10-20 us a
         # step, a noticeable share of a MuJoCo step. The wrapped env is kept for closing and rendering.
-        self._wrapped = gym.make(task, render_mode=render_mode)
+        self._wrapped = gym.make(task, render_mode=render_mode, **(task_kwargs or {}))
         self.task_env = self._wrapped.unwrapped
         obs_space = self._wrapped.observation_space
         act_space = self._wrapped.action_space
