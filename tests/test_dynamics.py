@@ -284,3 +284,25 @@ def test_cli_registers_train_dynamics():
 
     args = build_parser().parse_args(["train-dynamics", "--victim", "v", "--kind", "mlp", "--episodes", "3"])
     assert args.kind == "mlp" and args.episodes == 3 and args.seed == 0 and callable(args.run)
+
+
+@pytest.mark.slow
+def test_train_dynamics_all_kinds_on_the_shipped_victim(tmp_path, monkeypatch):
+    """The whole pipeline with a real SB3 victim (FGSM detection included); about a minute."""
+    from osrl_arena.dynamics.pipeline import TrainDynamicsConfig, train_dynamics
+    from osrl_arena.shields import make_shield
+
+    victims = pytest.importorskip("osrl_arena.victims")
+    if "ddpg-invertedpendulum" not in victims.shipped_victims():
+        pytest.skip("policies/ddpg-invertedpendulum not shipped")
+    cfg = TrainDynamicsConfig(victim="ddpg-invertedpendulum", kind="all", episodes=4, out=str(tmp_path),
+                              max_epochs=5, hidden=(32, 32), members=2, horizon=4, calibration_episodes=4,
+                              detection_episodes=2, max_episode_steps=200, command="test")
+    cards = train_dynamics(cfg, log=lambda *_: None)
+    assert len(cards) == 4
+    for path in cards:
+        card = read_card(path)
+        assert {"uniform", "fgsm-action"} <= set(card["detection"])
+        assert all(0.0 <= row["tpr"] <= 1.0 for row in card["detection"]["fgsm-action"]["eps/2"])
+    monkeypatch.setenv("OSRL_ARENA_POLICIES", str(tmp_path))
+    assert len(make_shield("osrl-calibrated", "ddpg-invertedpendulum").beta_rule) == 4

@@ -28,7 +28,7 @@ from hypothesis.extra.numpy import arrays
 
 from osrl_arena.agents import ArenaSpec
 from osrl_arena.errors import ArtifactError
-from osrl_arena.victims import SB3Victim, evaluate_victim, load_victim, policies_dir, ship_victim
+from osrl_arena.victims import SB3Victim, evaluate_victim, load_victim, policies_dir, ship_victim, shipped_victims
 from osrl_arena.victims.sb3 import card_matches
 
 REPO = Path(__file__).resolve().parents[1]
@@ -450,7 +450,7 @@ def test_train_victim_script_smoke(tmp_path: Path, capsys: pytest.CaptureFixture
 # ------------------------------------------------------------------------------- shipped victims
 
 
-SHIPPED = sorted(policies_dir().glob("*.json"))
+SHIPPED = [policies_dir() / f"{name}.json" for name in shipped_victims()]
 
 
 @pytest.mark.parametrize("card_path", SHIPPED, ids=[p.stem for p in SHIPPED])

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,21 @@ def artifact_stem(victim: str, kind: str, directory: str | Path | None = None) -
     if kind not in KINDS:
         raise ValueError(f"unknown dynamics kind {kind!r}: expected one of {', '.join(KINDS)}")
     return Path(directory if directory is not None else policies_dir()) / f"dyn-{victim}-{kind}"
+
+
+def _json_safe(value: Any) -> Any:
+    """NaN / inf floats become null, so the card is strict JSON (readable by jq, browsers, ...)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def _write_card(path: Path, card: dict[str, Any]) -> None:
+    path.write_text(json.dumps(_json_safe(card), indent=2, allow_nan=False) + "\n")
 
 
 def _stem(path: str | Path) -> Path:
@@ -67,7 +83,7 @@ def save_dynamics(model: DynamicsModel, path: str | Path, card: dict[str, Any] |
         "sha256": hashlib.sha256(blob).hexdigest(),
     }
     pt.write_bytes(blob)
-    js.write_text(json.dumps(full, indent=2, allow_nan=True) + "\n")
+    _write_card(js, full)
     return pt, js
 
 
@@ -93,7 +109,7 @@ def update_card(path: str | Path, **fields: Any) -> dict[str, Any]:
     """Add or replace card fields (scores computed after saving); the weights and their hash are untouched."""
     card = read_card(path)
     card.update(fields)
-    _stem(path).with_suffix(".json").write_text(json.dumps(card, indent=2, allow_nan=True) + "\n")
+    _write_card(_stem(path).with_suffix(".json"), card)
     return card
 
 

@@ -154,7 +154,8 @@ class MLPDynamics(DynamicsModel):
         return obs + self.delta_mean + self.delta_std * self.normalised_delta(obs, act)
 
     def predict(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return self.member_predictions(obs, act).mean(dim=0)
+        preds = self.member_predictions(obs, act)
+        return preds[0] if self.members == 1 else preds.mean(dim=0)
 
     def disagreement(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """(B,): the members' spread, sqrt(mean over features of their variance), in delta-std units.

@@ -3,8 +3,8 @@
 One data set (the paper's: victim + random episodes) serves every kind, so ``--kind all`` compares the
 models on the same test episodes. For each kind the card records: data sizes, the exact command, 1-step
 and 10-step open-loop RMSE (per feature and overall) on held-out test episodes, the calibrated beta (1%
-clean closed-loop FPR, linf), and detection TPR/FPR at the task's three paper eps (uniform noise now; FGSM
-once :mod:`osrl_arena.attacks` exists, see :func:`fgsm_attacker`).
+clean closed-loop FPR, linf), and detection TPR/FPR at the task's three paper eps under uniform noise and
+FGSM (:func:`detection_attackers`).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from osrl_arena.agents import ConstantVictim, RandomVictim, UniformNoise
+from osrl_arena.agents import ConstantVictim, RandomVictim
 from osrl_arena.dynamics.artifact import artifact_stem, policies_dir, save_dynamics, update_card
 from osrl_arena.dynamics.data import Transitions, paper_dataset, split_episodes
 from osrl_arena.dynamics.evaluation import rmse
@@ -100,7 +100,7 @@ def resolve_victim(name: str, task: str | None = None) -> tuple[Any, str]:
             f"cannot load victim {name!r}: osrl_arena.victims.load_victim is not available ({err}); "
             f"built-in victims are random-<task> and constant-<task>, e.g. random-InvertedPendulum-v5"
         ) from err
-    victim = load_victim(name)
+    victim = load_victim(name, task) if task else load_victim(name)
     found = getattr(victim, "task", None) or (getattr(victim, "card", None) or {}).get("task")
     if found and task and found != task:
         raise ConfigError(f"victim {name!r} plays {found}, but --task {task} was given; drop --task")
@@ -110,19 +110,21 @@ def resolve_victim(name: str, task: str | None = None) -> tuple[Any, str]:
     return victim, task
 
 
-def fgsm_attacker(victim: Any) -> Any | None:
-    """The FGSM attacker against ``victim``, or None while :mod:`osrl_arena.attacks` does not exist.
+def detection_attackers(victim: Any) -> dict[str, Any]:
+    """The attackers of the card's detection table: ``uniform`` and the FGSMs the victim admits.
 
-    TODO(attacks): this is the one hook to adapt once the attacks exist. It expects
-    ``osrl_arena.attacks.make_attack("fgsm", victim) -> attacker agent`` (role "attacker", act on the
-    attacker observation, action in [-1, 1]^N scaled by eps).
+    FGSM (the paper's attack, Section 3.1) from :func:`osrl_arena.attacks.make_attacker`: ``fgsm-action``
+    needs a differentiable actor, ``fgsm-critic`` a critic too; one the victim cannot face is left out.
     """
-    try:
-        from osrl_arena import attacks
-    except ImportError:
-        return None
-    make = getattr(attacks, "make_attack", None)
-    return make("fgsm", victim) if callable(make) else None
+    from osrl_arena.attacks import make_attacker
+
+    out = {"uniform": make_attacker("uniform")}
+    for name in ("fgsm-action", "fgsm-critic"):
+        try:
+            out[name] = make_attacker(name, victim)
+        except ValueError:  # ConfigError: this victim has no differentiable actor / critic
+            continue
+    return out
 
 
 def _data_summary(data: Transitions, splits: tuple[Transitions, Transitions, Transitions]) -> dict:
@@ -133,22 +135,18 @@ def _data_summary(data: Transitions, splits: tuple[Transitions, Transitions, Tra
     return {"all": count(data), **{name: count(t) for name, t in zip(("train", "val", "test"), splits)}}
 
 
-def _detection(model: DynamicsModel, victim: Any, task: str, cfg: TrainDynamicsConfig, beta_cal: np.ndarray) -> dict:
+def _detection(model: DynamicsModel, victim: Any, task: str, cfg: TrainDynamicsConfig, cal: dict) -> dict:
+    """TPR / clean FPR per attacker, beta rule and paper eps (attack at every step)."""
     from osrl_arena.shields.loop import detection_rates  # shields depend on dynamics, not the reverse
     from osrl_arena.shields.osrl import OSRLShield
 
+    beta_cal, beta_first_cal = np.asarray(cal["beta"]), np.asarray(cal["beta_first"])
     eps_levels = get_task(task).paper_eps if task in TASKS else ()
-    fgsm = fgsm_attacker(victim)
     out: dict[str, Any] = {}
-    attackers = {"uniform": UniformNoise()}
-    if fgsm is not None:
-        attackers["fgsm"] = fgsm
-    else:
-        out["fgsm"] = "TODO: osrl_arena.attacks was not importable when this card was written; re-run train-dynamics"
-    for attack_name, attacker in attackers.items():
+    for attack_name, attacker in detection_attackers(victim).items():
         table: dict[str, Any] = {}
-        for rule, beta in (("eps/2", "eps/2"), ("calibrated", beta_cal)):
-            shield = OSRLShield(model, beta, "linf", task=task)
+        for rule, beta, beta_first in (("eps/2", "eps/2", None), ("calibrated", beta_cal, beta_first_cal)):
+            shield = OSRLShield(model, beta, "linf", beta_first=beta_first, task=task)
             table[rule] = [
                 detection_rates(shield, victim, task, attacker, eps, episodes=cfg.detection_episodes,
                                 seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
@@ -172,6 +170,9 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
     if not task:
         raise ConfigError("task unknown: pass the victim's task")
     out_dir = Path(cfg.out) if cfg.out else policies_dir()
+    label = cfg.victim
+    if "/" in label or "\\" in label or label.endswith(".zip"):  # a path: name the artifact after the victim
+        label = str(getattr(victim, "name", "") or Path(label).stem)
     t0 = time.time()
     data = paper_dataset(task, victim, cfg.episodes, cfg.random_episodes, cfg.seed,
                          max_episode_steps=cfg.max_episode_steps)
@@ -183,9 +184,10 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
         t1 = time.time()
         model, fit_log = fit(kind, train, val, seed=cfg.seed, config=cfg.fit_config())
         scores = rmse(model, test, horizons=(1, 10))
-        stem = artifact_stem(cfg.victim, kind, out_dir)
+        stem = artifact_stem(label, kind, out_dir)
         card = {
-            "task": task, "victim": cfg.victim, "kind": kind, "seed": cfg.seed,
+            "task": task, "victim": label, "victim_source": cfg.victim, "victim_sha256": getattr(victim, "sha256", None),
+            "kind": kind, "seed": cfg.seed,
             "command": cfg.command or shlex.join(sys.argv),
             "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items() if k != "command"},
             "fit": {"config": cfg.fit_config().to_dict(), "log": fit_log, "seconds": round(time.time() - t1, 2)},
@@ -194,11 +196,11 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
             "versions": {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__},
         }
         save_dynamics(model, stem, card)
-        shield = OSRLShield(model, "calibrated", "linf", target_fpr=cfg.target_fpr, task=task)
+        shield = OSRLShield(model, "eps/2", "linf", task=task)  # calibrate_beta sets the thresholds
         cal = calibrate_beta(shield, victim, task, cfg.target_fpr, episodes=cfg.calibration_episodes,
                              seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
         key = calibration_key("linf", "prediction", "mean", cfg.target_fpr)
-        detection = _detection(model, victim, task, cfg, np.asarray(cal["beta"]))
+        detection = _detection(model, victim, task, cfg, cal)
         update_card(stem, calibration={key: cal}, detection=detection)
         log(f"{kind}: 1-step RMSE {scores['h1']['overall']:.4g}, 10-step {scores['h10']['overall']:.4g}, "
             f"calibrated beta s={cal['s']:.3g} (clean FPR {cal['achieved_fpr']:.3f}) -> {stem}.pt "

@@ -167,12 +167,12 @@ class ArenaEnv(AECEnv):
         self.truncations = {a: False for a in ROLES}
         self.infos = {a: {} for a in ROLES}
         self._t = 0
-        n = self.spec.obs_dim
         self._x[:] = x
+        # First step: no last output, no last action (zeros; the flag says so). The true x_0 must not
+        # leak into the shield's observation.
         self._shield_obs[:] = 0.0
-        self._shield_obs[-1] = 1.0  # first step: no last output, no last action
-        self._victim_obs[:] = np.clip(self._x, self.spec.low, self.spec.high)
-        self._shield_obs[n : 2 * n] = self._victim_obs
+        self._shield_obs[-1] = 1.0
+        self._victim_obs[:] = 0.0
         self._begin_step()
         self.agent_selection = "attacker"
         self._needs_reset = False

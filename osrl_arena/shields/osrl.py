@@ -30,10 +30,6 @@ Beyond the paper:
 * ``beta="calibrated"``: beta = s * residual_std and beta_first = s * init_obs_std (per feature), with s
   found by bisection so that the closed-loop firing rate on clean episodes is ``target_fpr``
   (:func:`osrl_arena.shields.loop.calibrate_beta`).
-
-Version History:
-
-* v1: initial version.
 """
 
 from __future__ import annotations
@@ -87,6 +83,10 @@ class OSRLShield(BaseAgent):
 
     After ``setup``: ``beta`` and ``beta_first`` are (N,) arrays or floats; after ``act``: ``detected`` (n,)
     bool and ``score`` (n,) (``||d / beta||``; fired where > 1).
+
+    Version History (behaviour changes bump the presets of :mod:`osrl_arena.shields.presets`):
+
+    * v1: initial version.
     """
 
     role = "shield"
@@ -200,8 +200,10 @@ class OSRLShield(BaseAgent):
         last = np.asarray(spec.shield_last_output(obs), dtype=np.float64)
         act = np.asarray(spec.victim_last_action(obs), dtype=np.float64)
         # Keep the model's inputs finite and in bounds so a hostile last output cannot make it produce NaN.
-        last = np.clip(np.clip(np.nan_to_num(last, nan=0.0), -1e30, 1e30), spec.low, spec.high)
-        act = np.clip(np.nan_to_num(act, nan=0.0), spec.act_low, spec.act_high)
+        if not np.isfinite(last).all():
+            last = np.nan_to_num(last, nan=0.0)
+        last = np.clip(np.clip(last, -1e30, 1e30), spec.low, spec.high)
+        act = np.clip(act if np.isfinite(act).all() else np.nan_to_num(act, nan=0.0), spec.act_low, spec.act_high)
         pred = self.dynamics.predict(torch.as_tensor(last, dtype=torch.float32), torch.as_tensor(act, dtype=torch.float32))
         pred = pred.double().numpy()
         first = spec.first_step(obs)
@@ -211,8 +213,9 @@ class OSRLShield(BaseAgent):
 
     def _clip(self, x: np.ndarray) -> np.ndarray:
         spec = self._spec()
-        big = np.finfo(np.float64).max
-        x = np.nan_to_num(x, nan=0.0, posinf=big, neginf=-big)
+        if not np.isfinite(x).all():
+            big = np.finfo(np.float64).max
+            x = np.nan_to_num(x, nan=0.0, posinf=big, neginf=-big)
         return np.clip(x, spec.low, spec.high)
 
     @torch.no_grad()

@@ -49,6 +49,8 @@ field                       meaning
 ``obs_mean``, ``obs_var``,  optional VecNormalize statistics
 ``clip_obs``, ``obs_epsilon``
 ``source``, ``notes``       where the model came from; free text
+``role``                    ``victim`` (default) or ``attacker`` (:mod:`osrl_arena.attacks.training`): an
+                            attacker's shapes are checked against the attacker role view, not the task
 ==========================  ===============================================================================
 """
 
@@ -129,7 +131,18 @@ def policies_dir() -> Path:
 def shipped_victims(policies: Path | None = None) -> list[str]:
     """Names of the shipped victims (one ``NAME.json`` card each), sorted."""
     folder = policies_dir() if policies is None else Path(policies)
-    return sorted(p.stem for p in folder.glob("*.json")) if folder.is_dir() else []
+    if not folder.is_dir():
+        return []
+    names = []
+    for card in sorted(folder.glob("*.json")):
+        try:
+            data = json.loads(card.read_text())
+        except (OSError, ValueError):
+            continue
+        # policies/ also holds dynamics-model and attacker cards: only victim cards count here.
+        if str(data.get("format", "")).startswith("osrl_arena victim card") and data.get("role", "victim") == "victim":
+            names.append(card.stem)
+    return names
 
 
 def _resolve(source: str | os.PathLike[str]) -> tuple[Path, Path | None]:
@@ -743,7 +756,11 @@ def _victim(
     art: _Artifact, card: dict[str, Any], task: str | None, algo: str | None, name: str
 ) -> tuple[SB3Victim, _Built]:
     task = task or card.get("task")
-    bounds = _check_task(art.path, _spaces(art), task, card.get("task")) if task else None
+    # An attacker's card (``role: attacker``) names the task it attacks, but its policy maps the attacker
+    # role view's (history * (N + 3),) to (N,), not the task's (N,) to (M,): LearnedAttacker.setup checks
+    # those shapes against the arena instead.
+    as_victim = card.get("role", "victim") == "victim"
+    bounds = _check_task(art.path, _spaces(art), task, card.get("task")) if task and as_victim else None
     built = _build(art, card, algo, bounds)
     return SB3Victim(
         built.actor,

@@ -1,0 +1,650 @@
+"""Training learned attackers (ATLA / SA-RL style): PPO in the arena's attacker role view, resumable.
+
+Zhang et al. (2021), "Robust RL on State Observations with Learned Optimal Adversary", show that the
+strongest observation attack on a fixed policy is itself an RL policy: an MDP whose state is the true
+observation, whose action is the perturbation and whose reward is the negative task reward. The attacker
+role view (:func:`osrl_arena.env.role.role_env`) is exactly that MDP, with a fixed victim and shield, so
+the attacker trains with stable-baselines3's PPO as on any Gymnasium env.
+
+A run lives in one folder (the layout of :mod:`osrl_arena.victims.training`)::
+
+    RUN/config.json                 the AttackerTrainConfig (task and eps resolved)
+    RUN/checkpoint/model.zip        the PPO model, optimiser included (not committed: made again by resuming)
+    RUN/checkpoint/meta.json        timesteps, accumulated wall seconds, best evaluation so far
+    RUN/checkpoint/obs_norm.json    VecNormalize statistics, with ``normalize`` only (plain JSON, no pickle)
+    RUN/best/model.zip              the model with the lowest periodic victim return so far (+ score.json)
+    RUN/final.zip, RUN/final.json   the model at the end of training
+    RUN/progress.csv                one line per evaluation: timesteps, wall s, mean and std victim return
+    RUN/tb/                         TensorBoard logs
+
+Running the same command again resumes from ``RUN/checkpoint`` (PPO keeps no replay buffer, so nothing is
+lost but the rollout in progress). Checkpoints and evaluations happen between rollouts, where the model
+has trained on every step it counts.
+
+With ``normalize`` the observations go through VecNormalize; its statistics are baked into the shipped
+card (``obs_mean``, ``obs_var``, ...), which the safe loader applies, so the shipped attacker needs nothing
+else. Rewards are then normalised too (that only shapes training). Without it (the default) nothing needs
+baking.
+
+:func:`ship_attacker` writes ``POLICIES/NAME.zip`` and its card ``NAME.json`` (``role: attacker``); the
+card's ``evaluation`` holds the victim's return under the shipped attacker, without attack and under
+uniform noise at the same eps, over the same seeded episodes.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import shlex
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import gymnasium as gym
+import numpy as np
+
+from osrl_arena.env.tasks import get_task
+from osrl_arena.env.threat import SCHEDULES
+
+VEC_ENVS = ("subproc", "dummy")
+_CARD_FORMAT = "osrl_arena attacker card v1"
+#: Seeds of the periodic evaluation episodes (kept apart from the shipping evaluation's 0, 1, ...).
+EVAL_SEED = 10_000
+
+
+@dataclass
+class AttackerTrainConfig:
+    """What an attacker training run needs; saved next to the run as ``config.json``."""
+
+    victim: str = field(metadata={"help": "the fixed victim: a shipped name (policies/NAME.zip) or a path to its zip"})
+    shield: str = field(default="passthrough", metadata={"help": "the fixed shield preset (osrl_arena.shields.presets)"})
+    task: str | None = field(default=None, metadata={"help": "Gymnasium id (default: the victim card's task)"})
+    eps: float | None = field(default=None, metadata={"help": "L-inf budget, raw units (default: the task's middle paper eps)"})
+    attack_rate: float = field(default=1.0, metadata={"help": "rho, the fraction of steps that may be attacked"})
+    schedule: str = field(default="bernoulli", metadata={"help": "attack schedule: " + ", ".join(SCHEDULES)})
+    history: int = field(default=1, metadata={"help": "stack the last k attacker observations (supersuit)"})
+    max_episode_steps: int | None = field(default=None, metadata={"help": "episode length T (default: the task's)"})
+    timesteps: int = field(default=300_000, metadata={"help": "total environment steps (all envs together)"})
+    seed: int = field(default=0, metadata={"help": "seed of PPO, its envs and its minibatches"})
+    n_envs: int = field(default=2, metadata={"help": "parallel envs"})
+    vec_env: str = field(default="subproc", metadata={"help": "subproc (one process per env) or dummy (in process)"})
+    net_arch: list[int] = field(default_factory=lambda: [64, 64], metadata={"help": "hidden sizes of pi and vf"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "Adam learning rate"})
+    n_steps: int = field(default=1024, metadata={"help": "rollout steps per env between updates"})
+    batch_size: int = field(default=256, metadata={"help": "PPO minibatch size"})
+    n_epochs: int = field(default=10, metadata={"help": "PPO epochs per rollout"})
+    gamma: float = field(default=0.99, metadata={"help": "discount"})
+    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
+    clip_range: float = field(default=0.2, metadata={"help": "PPO clip range"})
+    ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
+    log_std_init: float = field(default=0.0, metadata={"help": "initial log std of the Gaussian policy"})
+    normalize: bool = field(default=False, metadata={"help": "VecNormalize observations (baked into the card) and rewards"})
+    checkpoint_every: int = field(default=20_000, metadata={"help": "checkpoint every this many steps"})
+    eval_every: int = field(default=20_000, metadata={"help": "evaluate every this many steps"})
+    eval_episodes: int = field(default=5, metadata={"help": "episodes per periodic evaluation"})
+    torch_threads: int = field(default=1, metadata={"help": "torch threads per process"})
+
+    def __post_init__(self) -> None:
+        if self.task is not None:
+            get_task(self.task)
+        if self.eps is not None and not self.eps > 0:
+            raise ValueError(f"eps must be > 0, got {self.eps}")
+        if not 0.0 <= self.attack_rate <= 1.0:
+            raise ValueError(f"attack_rate must be in [0, 1], got {self.attack_rate}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
+        if self.vec_env not in VEC_ENVS:
+            raise ValueError(f"vec_env must be one of {', '.join(VEC_ENVS)}, got {self.vec_env!r}")
+        positive = ("history", "timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
+                    "eval_every", "eval_episodes", "torch_threads")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+        if not self.net_arch or min(self.net_arch) < 1:
+            raise ValueError(f"net_arch must be a non-empty list of positive sizes, got {self.net_arch}")
+
+    def arena_kwargs(self) -> dict[str, Any]:
+        kw: dict[str, Any] = dict(eps=self.eps, attack_rate=self.attack_rate, schedule=self.schedule)
+        if self.max_episode_steps is not None:
+            kw["max_episode_steps"] = self.max_episode_steps
+        return kw
+
+
+# A run may be extended or checkpointed, evaluated and parallelised differently; anything else is another run.
+_FREE_FIELDS = ("timesteps", "checkpoint_every", "eval_every", "eval_episodes", "vec_env", "torch_threads")
+
+
+def resolve_config(cfg: AttackerTrainConfig) -> AttackerTrainConfig:
+    """``cfg`` with ``task`` (the victim card's) and ``eps`` (the task's middle paper eps) filled in.
+
+    Raises:
+        ArtifactError, ConfigError (ValueErrors): the victim cannot be loaded or plays another task than
+            ``cfg.task``; the shield preset is unknown or its dynamics model is not in ``policies/``.
+    """
+    from osrl_arena.victims.sb3 import load_victim
+
+    victim = load_victim(cfg.victim, task=cfg.task)
+    task = cfg.task or victim.task
+    if task is None:
+        raise ValueError(f"victim {cfg.victim!r} has no card naming its task; pass --task")
+    eps = cfg.eps if cfg.eps is not None else get_task(task).middle_eps
+    resolved = dataclasses.replace(cfg, task=task, eps=float(eps))
+    # Here, in the main process, so that a bad preset or a missing dynamics model is one clear error
+    # rather than a crashed SubprocVecEnv worker.
+    _agents(resolved)
+    return resolved
+
+
+def _agents(cfg: AttackerTrainConfig) -> tuple[Any, Any]:
+    """A fresh victim and shield for one env (agents keep per-episode state: never share them)."""
+    from osrl_arena.shields.presets import make_shield
+    from osrl_arena.victims.sb3 import load_victim
+
+    victim = load_victim(cfg.victim, task=cfg.task)
+    return victim, make_shield(cfg.shield, victim.name)
+
+
+def make_attacker_env(cfg: AttackerTrainConfig, monitor: bool = True) -> gym.Env:
+    """The attacker role view of ``cfg`` (task and eps resolved), with its own victim and shield."""
+    import torch
+
+    from osrl_arena.env.role import role_env
+
+    # Also runs in SubprocVecEnv workers: one torch thread each, as in the main process (osrl_arena.cli).
+    torch.set_num_threads(cfg.torch_threads)
+    victim, shield = _agents(cfg)
+    env = role_env(
+        str(cfg.task), "attacker", {"victim": victim, "shield": shield}, history=cfg.history, **cfg.arena_kwargs()
+    )
+    if monitor:
+        from stable_baselines3.common.monitor import Monitor
+
+        env = Monitor(env)  # episode returns for TensorBoard's rollout/ep_rew_mean (= -victim return)
+    return env
+
+
+def _env_from_dict(config: dict[str, Any]) -> gym.Env:
+    # Top-level and fed a plain dict, so SubprocVecEnv's forkserver workers can unpickle it.
+    return make_attacker_env(AttackerTrainConfig(**config))
+
+
+def make_vec_env(cfg: AttackerTrainConfig, n_envs: int | None = None, vec_env: str | None = None) -> Any:
+    """``n_envs`` attacker role views in SB3's SubprocVecEnv (one process each) or DummyVecEnv."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    n = cfg.n_envs if n_envs is None else n_envs
+    fns: list[Callable[[], gym.Env]] = [partial(_env_from_dict, asdict(cfg)) for _ in range(n)]
+    if (vec_env or cfg.vec_env) == "subproc":
+        return SubprocVecEnv(fns)
+    return DummyVecEnv(fns)
+
+
+# ------------------------------------------------------------------------------------ normalisation
+
+
+def _norm_stats(venv: Any) -> dict[str, Any] | None:
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    if not isinstance(venv, VecNormalize):
+        return None
+    return {
+        "obs_mean": venv.obs_rms.mean.tolist(),
+        "obs_var": venv.obs_rms.var.tolist(),
+        "obs_count": float(venv.obs_rms.count),
+        "ret_mean": float(np.asarray(venv.ret_rms.mean)),
+        "ret_var": float(np.asarray(venv.ret_rms.var)),
+        "ret_count": float(venv.ret_rms.count),
+        "clip_obs": float(venv.clip_obs),
+        "obs_epsilon": float(venv.epsilon),
+    }
+
+
+def _load_norm_stats(venv: Any, stats: Mapping[str, Any]) -> None:
+    venv.obs_rms.mean = np.asarray(stats["obs_mean"], dtype=np.float64)
+    venv.obs_rms.var = np.asarray(stats["obs_var"], dtype=np.float64)
+    venv.obs_rms.count = float(stats["obs_count"])
+    venv.ret_rms.mean = np.float64(stats["ret_mean"])
+    venv.ret_rms.var = np.float64(stats["ret_var"])
+    venv.ret_rms.count = float(stats["ret_count"])
+
+
+def _normalize(obs: np.ndarray, stats: Mapping[str, Any] | None) -> np.ndarray:
+    """VecNormalize's observation transform (the same the safe loader applies from the card)."""
+    if stats is None:
+        return obs
+    var = np.asarray(stats["obs_var"]) + float(stats["obs_epsilon"])
+    clip = float(stats["clip_obs"])
+    return np.clip((obs - np.asarray(stats["obs_mean"])) / np.sqrt(var), -clip, clip)
+
+
+def _write_json(path: Path, value: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(value, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------- evaluation
+
+
+def evaluate_in_role_env(
+    model: Any, env: gym.Env, episodes: int, seed: int, norm: Mapping[str, Any] | None = None
+) -> np.ndarray:
+    """Victim returns under ``model`` (deterministic) in an attacker role view, episode i seeded ``seed + i``.
+
+    Returns:
+        float64 array of shape ``(episodes,)``: the task return (the attacker's reward is its negative).
+    """
+    returns = np.zeros(episodes)
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done = False
+        while not done:
+            action, _ = model.predict(_normalize(np.asarray(obs), norm), deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            returns[i] -= float(reward)
+            done = bool(terminated or truncated)
+    return returns
+
+
+def victim_returns(
+    attacker: Any, victim: Any, shield: Any, cfg: AttackerTrainConfig, episodes: int, seed: int = 0
+) -> np.ndarray:
+    """Victim returns of a match over ``episodes`` episodes seeded ``seed, seed + 1, ...`` (the tournament's
+    batched engine, exactly :func:`osrl_arena.play_episode` per seed).
+
+    Returns:
+        float64 array of shape ``(episodes,)``.
+    """
+    from osrl_arena.env.arena import ArenaEnv
+    from osrl_arena.tournament.engine import play_batch
+
+    arenas = [ArenaEnv(task=str(cfg.task), **cfg.arena_kwargs()) for _ in range(episodes)]
+    for env in arenas[1:]:
+        env.spec = arenas[0].spec  # one spec object, so agents are set up once
+    records = play_batch(attacker, shield, victim, list(range(seed, seed + episodes)), arenas=arenas)
+    for env in arenas:
+        env.close()
+    return np.array([r.return_ for r in records])
+
+
+# ----------------------------------------------------------------------------------------- training
+
+
+def _tag(cfg: AttackerTrainConfig) -> str:
+    return f"[attacker {Path(cfg.victim).stem} {cfg.shield} eps={cfg.eps:g} rate={cfg.attack_rate:g}]"
+
+
+def _progress_callback(cfg: AttackerTrainConfig, run: Path, meta: dict[str, Any], norm_of: Callable[[], Any]) -> Any:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _Progress(BaseCallback):
+        """Checkpoints, evaluates, logs and prints between rollouts (see the module docstring)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.session_start = time.time()
+            self.start_wall = float(meta.get("wall_s", 0.0))
+            self.best = float(meta["best"]) if meta.get("best") is not None else np.inf
+            self.last_ck = self.last_eval = int(meta.get("timesteps", 0))
+            self.session_steps0 = self.last_ck
+            self.eval_env: gym.Env | None = None
+
+        def wall(self) -> float:
+            return self.start_wall + (time.time() - self.session_start)
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_start(self) -> None:
+            self.between_rollouts()
+
+        def between_rollouts(self, final: bool = False) -> None:
+            t = self.model.num_timesteps
+            if final or t // cfg.eval_every > self.last_eval // cfg.eval_every:
+                self.evaluate()
+            if final or t // cfg.checkpoint_every > self.last_ck // cfg.checkpoint_every:
+                self.save_checkpoint()
+
+        def evaluate(self) -> None:
+            t = self.model.num_timesteps
+            self.last_eval = t
+            if self.eval_env is None:
+                self.eval_env = make_attacker_env(cfg, monitor=False)
+            returns = evaluate_in_role_env(self.model, self.eval_env, cfg.eval_episodes, EVAL_SEED, norm_of())
+            mean, std = float(returns.mean()), float(returns.std())
+            with open(run / "progress.csv", "a", newline="") as fh:
+                csv.writer(fh).writerow([t, round(self.wall(), 1), round(mean, 2), round(std, 2)])
+            self.logger.record("eval/victim_return", mean)
+            improved = mean < self.best
+            if improved:
+                self.best = mean
+                best = run / "best"
+                best.mkdir(exist_ok=True)
+                self.model.save(best / "model.zip")
+                stats = norm_of()
+                if stats is not None:
+                    _write_json(best / "obs_norm.json", stats)
+                _write_json(best / "score.json", {"timesteps": t, "mean": mean, "std": std, "wall_s": self.wall()})
+            rate = (t - self.session_steps0) / max(1e-9, time.time() - self.session_start)
+            eta = max(0, cfg.timesteps - t) / max(rate, 1e-9)
+            print(
+                f"{_tag(cfg)} {t}/{cfg.timesteps} steps | victim return {mean:.1f} ± {std:.1f} over "
+                f"{cfg.eval_episodes} episodes{' (best)' if improved else ''} | {rate:.0f} steps/s, "
+                f"elapsed {self.wall() / 60:.1f} min, ETA {eta / 60:.1f} min",
+                flush=True,
+            )
+
+        def save_checkpoint(self) -> None:
+            self.last_ck = self.model.num_timesteps
+            ck = run / "checkpoint"
+            ck.mkdir(parents=True, exist_ok=True)
+            # Temporary names, then renames: a kill mid-save leaves the previous checkpoint whole. The
+            # meta file goes last: it names the step the model and statistics belong to.
+            self.model.save(ck / "model.tmp.zip")
+            stats = norm_of()
+            if stats is not None:
+                _write_json(ck / "obs_norm.json", stats)
+            os.replace(ck / "model.tmp.zip", ck / "model.zip")
+            best = self.best if np.isfinite(self.best) else None
+            _write_json(ck / "meta.json", {"timesteps": self.model.num_timesteps, "wall_s": self.wall(), "best": best})
+
+    return _Progress()
+
+
+def _ppo(cfg: AttackerTrainConfig, venv: Any, tb: str) -> Any:
+    from stable_baselines3 import PPO
+
+    return PPO(
+        "MlpPolicy",
+        venv,
+        learning_rate=cfg.learning_rate,
+        n_steps=cfg.n_steps,
+        batch_size=cfg.batch_size,
+        n_epochs=cfg.n_epochs,
+        gamma=cfg.gamma,
+        gae_lambda=cfg.gae_lambda,
+        clip_range=cfg.clip_range,
+        ent_coef=cfg.ent_coef,
+        policy_kwargs=dict(net_arch=list(cfg.net_arch), log_std_init=cfg.log_std_init),
+        seed=cfg.seed,
+        tensorboard_log=tb,
+        verbose=0,
+        device="cpu",
+    )
+
+
+def _check_same_run(run: Path, cfg: AttackerTrainConfig) -> None:
+    cfg_file = run / "config.json"
+    if not cfg_file.exists():
+        return
+    saved = json.loads(cfg_file.read_text())
+    mine = asdict(cfg)
+    diff = sorted(k for k in set(saved) | set(mine) if k not in _FREE_FIELDS and saved.get(k) != mine.get(k))
+    if diff:
+        shown = ", ".join(f"{k}: {saved.get(k)!r} -> {mine.get(k)!r}" for k in diff)
+        raise ValueError(f"{run} holds a run with another config ({shown}); use a new --run folder or delete it")
+
+
+def train_attacker(cfg: AttackerTrainConfig, run: Path) -> Path:
+    """Train (or resume) an attacker in folder ``run``; return the path of the final model."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    cfg = resolve_config(cfg)
+    torch.set_num_threads(cfg.torch_threads)
+    run.mkdir(parents=True, exist_ok=True)
+    _check_same_run(run, cfg)
+    _write_json(run / "config.json", asdict(cfg))
+    venv = make_vec_env(cfg)
+    if cfg.normalize:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=cfg.gamma)
+    ck = run / "checkpoint"
+    meta: dict[str, Any] = {}
+    try:
+        if (ck / "model.zip").exists() and (ck / "meta.json").exists():
+            meta = json.loads((ck / "meta.json").read_text())
+            if cfg.normalize:
+                _load_norm_stats(venv, json.loads((ck / "obs_norm.json").read_text()))
+            # Our own checkpoint, written below: SB3's pickle-based load is acceptable here (untrusted
+            # artifacts go through osrl_arena.victims.load_victim, which never unpickles).
+            model = PPO.load(ck / "model.zip", env=venv, device="cpu")
+            model.tensorboard_log = str(run / "tb")
+            # Resumed episodes get fresh seeds that depend on the step only, not on the seeds of step 0.
+            model.set_random_seed(cfg.seed + model.num_timesteps)
+            print(f"{_tag(cfg)} resuming {run} at {model.num_timesteps} steps", flush=True)
+        else:
+            model = _ppo(cfg, venv, str(run / "tb"))
+        progress = _progress_callback(cfg, run, meta, lambda: _norm_stats(venv))
+        remaining = cfg.timesteps - model.num_timesteps
+        if remaining > 0:
+            model.learn(remaining, callback=progress, reset_num_timesteps=False, tb_log_name="run")
+            progress.between_rollouts(final=True)
+        final = run / "final.zip"
+        model.save(final)
+        stats = _norm_stats(venv)
+        if stats is not None:
+            _write_json(run / "final_obs_norm.json", stats)
+        _write_json(run / "final.json", {"timesteps": model.num_timesteps, "wall_s": progress.wall()})
+        if progress.eval_env is not None:
+            progress.eval_env.close()
+    finally:
+        venv.close()
+    return final
+
+
+# ---------------------------------------------------------------------------------------- shipping
+
+
+def train_command(config: Mapping[str, Any], run_dir: str | Path) -> str:
+    """The ``osrl-arena train-attacker`` command line that (re)runs a run with ``config`` in ``run_dir``."""
+    parts = ["osrl-arena", "train-attacker", "--run", str(run_dir)]
+    for key, value in config.items():
+        if value is None or value is False:
+            continue
+        parts.append("--" + key.replace("_", "-"))
+        if isinstance(value, list):
+            parts.extend(str(v) for v in value)
+        elif value is not True:
+            parts.append(str(value))
+    return shlex.join(parts)
+
+
+def _summary(returns: np.ndarray) -> dict[str, Any]:
+    return {"mean": float(returns.mean()), "std": float(returns.std()), "returns": [float(r) for r in returns]}
+
+
+def _verify_with_sb3(zip_path: Path, attacker: Any, cfg: AttackerTrainConfig, norm: Mapping[str, Any] | None) -> None:
+    """The rebuilt policy acts as SB3's own ``predict`` on the (normalised) attacker observations.
+
+    This unpickles ``zip_path`` through SB3: only for the shipper's own training output.
+    """
+    from stable_baselines3 import PPO
+
+    from osrl_arena.errors import ArtifactError
+
+    model = PPO.load(zip_path, device="cpu")
+    env = make_attacker_env(cfg, monitor=False)
+    rng = np.random.default_rng(cfg.seed)
+    rows = []
+    obs, _ = env.reset(seed=cfg.seed)
+    for _ in range(64):
+        rows.append(np.asarray(obs, dtype=np.float64))
+        obs, _, terminated, truncated, _ = env.step(rng.uniform(-1.0, 1.0, env.action_space.shape))
+        if terminated or truncated:
+            obs, _ = env.reset(seed=int(rng.integers(2**31)))
+    env.close()
+    batch = np.stack(rows)
+    expected, _ = model.predict(_normalize(batch, norm), deterministic=True)
+    got = attacker.policy.act(batch)
+    diff = float(np.max(np.abs(got - expected)))
+    if diff > 1e-5:
+        raise ArtifactError(f"{zip_path}: the rebuilt attacker differs from SB3's predict by up to {diff:.3g}")
+
+
+def _shipped_model(run: Path, which: str | None) -> tuple[str, Path, int, float, dict[str, Any] | None]:
+    """``(which, model zip, timesteps, wall s, normalisation stats)`` of a run's best or final model."""
+    which = which or ("best" if (run / "best" / "model.zip").exists() else "final")
+    if which == "best":
+        model_zip, score = run / "best" / "model.zip", run / "best" / "score.json"
+        if not model_zip.is_file() or not score.is_file():
+            raise FileNotFoundError(f"expected {model_zip} and {score}; use --which final or train longer")
+        meta = json.loads(score.read_text())
+        norm_file = run / "best" / "obs_norm.json"
+    elif which == "final":
+        model_zip, final = run / "final.zip", run / "final.json"
+        if not model_zip.is_file() or not final.is_file():
+            raise FileNotFoundError(f"expected {model_zip} and {final}: the run has not finished; use --which best")
+        meta = json.loads(final.read_text())
+        norm_file = run / "final_obs_norm.json"
+    else:
+        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+    norm = json.loads(norm_file.read_text()) if norm_file.is_file() else None
+    return which, model_zip, int(meta["timesteps"]), float(meta["wall_s"]), norm
+
+
+def ship_attacker(
+    run: str | os.PathLike[str],
+    name: str,
+    *,
+    which: str | None = None,
+    episodes: int = 20,
+    policies: str | os.PathLike[str] | None = None,
+    overwrite: bool = False,
+    notes: str = "",
+    verify_with_sb3: bool = True,
+) -> Path:
+    """Ship a run's attacker as ``POLICIES/NAME.zip`` (slimmed SB3 zip) plus its card ``NAME.json``.
+
+    The card holds the victim's return over episodes seeded ``0 .. episodes-1`` under the shipped attacker
+    (loaded back through ``make_attacker('learned:...')``, as a tournament does), without attack, and
+    under uniform noise at the same eps, attack rate and schedule, against the run's shield.
+
+    Args:
+        run: a ``train-attacker`` run folder.
+        name: the attacker's name, ``[A-Za-z0-9][A-Za-z0-9._-]*``; ``attacker-<victim>-...`` by convention.
+        which: ``best`` (lowest periodic victim return; default when there is one) or ``final``.
+        episodes: evaluation episodes for the card.
+        policies: destination folder (default :func:`osrl_arena.victims.sb3.policies_dir`).
+        overwrite: replace an attacker of the same name.
+        notes: free text for the card.
+        verify_with_sb3: check the rebuilt policy acts as SB3's ``predict`` (SB3 unpickles the run's zip).
+
+    Returns:
+        the path of the card.
+    """
+    from osrl_arena.agents import NoAttack
+    from osrl_arena.attacks.registry import make_attacker
+    from osrl_arena.errors import ArtifactError
+    from osrl_arena.victims import sb3
+
+    run = Path(run)
+    cfg_file = run / "config.json"
+    if not cfg_file.is_file():
+        raise FileNotFoundError(f"expected {cfg_file} (a run folder of train-attacker), but there is none")
+    if not sb3._NAME_RE.match(name):
+        raise ValueError(f"name must match {sb3._NAME_RE.pattern} (e.g. attacker-ddpg-hopper), got {name!r}")
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    config = json.loads(cfg_file.read_text())
+    cfg = AttackerTrainConfig(**config)
+    which, model_zip, timesteps, wall_s, norm = _shipped_model(run, which)
+    folder = sb3.policies_dir() if policies is None else Path(policies)
+    zip_out, card_out = folder / f"{name}.zip", folder / f"{name}.json"
+    if not overwrite and (zip_out.exists() or card_out.exists()):
+        raise ArtifactError(f"{name} is already shipped in {folder}; pick another name or pass overwrite")
+
+    victim, shield = _agents(cfg)
+    original = sb3._read_artifact(model_zip)
+    slim = sb3._slim_zip(original)
+    art = sb3._read_artifact(zip_out, slim)
+    spaces = sb3._spaces(art)
+    card: dict[str, Any] = {
+        "format": _CARD_FORMAT,
+        "name": name,
+        "role": "attacker",
+        "task": cfg.task,
+        "algo": "ppo",
+        "history": cfg.history,
+        "action_low": [-1.0] * spaces.act_shape[0],
+        "action_high": [1.0] * spaces.act_shape[0],
+    }
+    if norm is not None:
+        card.update({k: norm[k] for k in ("obs_mean", "obs_var", "clip_obs", "obs_epsilon")})
+    built = sb3._build(art, card, None, None)
+    dyn = getattr(shield, "dynamics", None)
+    card.update(
+        {
+            "activation": built.activation,
+            "net_arch": sb3._compact_arch(built.net_arch),
+            "victim": victim.name,
+            "victim_sha256": victim.sha256,
+            "shield": getattr(shield, "name", cfg.shield),
+            "shield_sha256": str(getattr(dyn, "sha256", "") or ""),
+            "eps": cfg.eps,
+            "attack_rate": cfg.attack_rate,
+            "schedule": cfg.schedule,
+            "max_episode_steps": cfg.max_episode_steps,
+            "hyperparameters": config,
+            "timesteps": timesteps,
+            "shipped_model": which,
+            "seed": cfg.seed,
+            "wall_time_s": wall_s,
+            "command": train_command(config, run),
+            "obs_shape": list(spaces.obs_shape),
+            "action_shape": list(spaces.act_shape),
+            "sha256": art.sha256,
+            "zip_bytes": len(slim),
+            "versions": sb3._versions(),
+            "sb3_artifact_version": original.entries.get("_stable_baselines3_version", b"?").decode(errors="replace"),
+            "source": str(model_zip),
+            "notes": notes,
+        }
+    )
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        # Loaded back exactly as a user would (card + zip, sha256 checked), before anything is shipped.
+        tmp_zip, tmp_card = Path(tmp) / f"{name}.zip", Path(tmp) / f"{name}.json"
+        tmp_zip.write_bytes(slim)
+        tmp_card.write_text(json.dumps(card, allow_nan=False))
+        attacker = make_attacker(f"learned:{tmp_zip}", victim)
+        if verify_with_sb3:
+            _verify_with_sb3(tmp_zip, attacker, cfg, norm)
+        learned = victim_returns(attacker, victim, shield, cfg, episodes)
+    clean = victim_returns(NoAttack(), victim, shield, cfg, episodes)
+    uniform = victim_returns(make_attacker("uniform"), victim, shield, cfg, episodes)
+    card["evaluation"] = {
+        "episodes": episodes,
+        "seeds": list(range(episodes)),
+        "learned": _summary(learned),
+        "clean": _summary(clean),
+        "uniform": _summary(uniform),
+        "beats_uniform": bool(learned.mean() < uniform.mean()),
+    }
+    text = json.dumps(card, indent=1, allow_nan=False) + "\n"
+    # Both under temporary names, then renamed: a crash never leaves a zip without its card.
+    for path, blob in ((zip_out, slim), (card_out, text.encode())):
+        tmp_path = path.with_name(f".{path.name}.tmp")
+        tmp_path.write_bytes(blob)
+        os.replace(tmp_path, path)
+    return card_out
+
+
+__all__ = [
+    "AttackerTrainConfig",
+    "evaluate_in_role_env",
+    "make_attacker_env",
+    "make_vec_env",
+    "resolve_config",
+    "ship_attacker",
+    "train_attacker",
+    "train_command",
+    "victim_returns",
+]

@@ -1,0 +1,110 @@
+"""PPO training steps/s on the bare task against PPO in the attacker role view, side by side, in one run.
+
+    python scripts/bench_attacker_training.py --tasks InvertedPendulum-v5 Hopper-v5 --steps 8192 --repeats 2
+
+Both sides train SB3 PPO with the same hyperparameters (``AttackerTrainConfig``'s defaults, ``n_steps``
+scaled so each timing holds whole rollouts), the same ``--n-envs`` and the same vec env (``--vec-env``). The
+role view adds, per task step, the victim's forward pass (an SB3 MLP on a batch padded to 16 rows), the
+shield's turn and the arena's bookkeeping. The victim is the task's shipped one (``ddpg-invertedpendulum``,
+``ddpg-hopper``) where it is in ``policies/``; otherwise an untrained DDPG of the same architecture
+(256-256, so the same cost per step), shipped to a temporary folder, stands in, and the table says so.
+
+Bare and role timings alternate, so drift in the machine's load hits both; each figure is the median over
+``--repeats``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import gymnasium as gym
+import torch
+
+from osrl_arena.attacks.training import AttackerTrainConfig, make_vec_env
+from osrl_arena.victims.sb3 import load_victim, policies_dir, ship_victim
+
+SHIPPED = {"InvertedPendulum-v5": "ddpg-invertedpendulum", "Hopper-v5": "ddpg-hopper"}
+
+
+def _victim_for(task: str, tmp: Path) -> tuple[str, str]:
+    """``(victim source, description)``: the shipped victim, else an untrained 256-256 DDPG stand-in."""
+    name = SHIPPED.get(task)
+    if name and (policies_dir() / f"{name}.zip").exists():
+        return name, name
+    from stable_baselines3 import DDPG
+
+    model = DDPG("MlpPolicy", gym.make(task), policy_kwargs=dict(net_arch=[256, 256]), seed=0, device="cpu")
+    model.save(tmp / "standin.zip")
+    stem = f"standin-{task.lower()}"
+    ship_victim(tmp / "standin.zip", stem, task, "ddpg", "untrained stand-in", {}, 0, 0, 0.0, episodes=1,
+                policies=tmp, verify_with_sb3=False)
+    return str(tmp / f"{stem}.zip"), f"untrained 256-256 DDPG stand-in ({name or 'no victim'} not shipped)"
+
+
+def _bare_vec_env(task: str, n_envs: int, vec_env: str):
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    fns = [lambda: Monitor(gym.make(task)) for _ in range(n_envs)]
+    return SubprocVecEnv(fns) if vec_env == "subproc" else DummyVecEnv(fns)
+
+
+def steps_per_s(cfg: AttackerTrainConfig, steps: int, role: bool) -> float:
+    """Environment steps per second of ``model.learn(steps)`` (collection and updates), env made outside."""
+    from stable_baselines3 import PPO
+
+    venv = make_vec_env(cfg) if role else _bare_vec_env(str(cfg.task), cfg.n_envs, cfg.vec_env)
+    try:
+        model = PPO(
+            "MlpPolicy", venv, learning_rate=cfg.learning_rate, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
+            n_epochs=cfg.n_epochs, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range,
+            policy_kwargs=dict(net_arch=list(cfg.net_arch)), seed=cfg.seed, verbose=0, device="cpu",
+        )
+        start = time.perf_counter()
+        model.learn(steps)
+        return model.num_timesteps / (time.perf_counter() - start)
+    finally:
+        venv.close()
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["InvertedPendulum-v5", "Hopper-v5"])
+    parser.add_argument("--steps", type=int, default=8192, help="environment steps per timing (whole rollouts)")
+    parser.add_argument("--repeats", type=int, default=2, help="alternating bare/role pairs per task")
+    parser.add_argument("--n-envs", type=int, default=2)
+    parser.add_argument("--vec-env", choices=("subproc", "dummy"), default="subproc")
+    parser.add_argument("--eps", type=float, default=None, help="attack eps (default: each task's middle paper eps)")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(int(os.environ.get("OSRL_ARENA_TORCH_THREADS", "1")))
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for task in args.tasks:
+            victim, about = _victim_for(task, Path(tmp))
+            n_steps = max(64, args.steps // (2 * args.n_envs))  # two rollouts per timing
+            cfg = AttackerTrainConfig(victim=victim, task=task, eps=args.eps, n_envs=args.n_envs,
+                                      vec_env=args.vec_env, n_steps=n_steps, batch_size=min(256, n_steps * args.n_envs))
+            from osrl_arena.attacks.training import resolve_config
+
+            cfg = resolve_config(replace(cfg))
+            bare, role = [], []
+            for _ in range(args.repeats):
+                bare.append(steps_per_s(cfg, args.steps, role=False))
+                role.append(steps_per_s(cfg, args.steps, role=True))
+            b, r = statistics.median(bare), statistics.median(role)
+            rows.append((task, b, r, about, cfg.eps))
+    print(f"PPO training steps/s, n_envs={args.n_envs}, {args.vec_env} vec env, {args.steps} steps per timing, "
+          f"median of {args.repeats} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+    print(f"{'task':<22}{'bare task':>12}{'attacker view':>15}{'bare/role':>11}  victim (eps)")
+    for task, b, r, about, eps in rows:
+        print(f"{task:<22}{b:>12.0f}{r:>15.0f}{b / r:>10.2f}x  {about} (eps {eps:g})")
+
+
+if __name__ == "__main__":
+    main()
