@@ -81,3 +81,31 @@ def test_sgemm_rows_are_batch_invariant_from_min_rows():
     for rows in (MIN_ROWS, MIN_ROWS + 1, 33, 50):
         y, g = fwd_grad(x[:rows])
         assert torch.equal(y, ref_y[:rows]) and torch.equal(g, ref_g[:rows])
+
+
+@pytest.mark.parametrize("preset", ["osrl-paper", "osrl-ensemble", "osrl-projected"])
+@pytest.mark.parametrize("attacker", ["fgsm-critic", "shield-aware"])
+def test_batched_rows_equal_aec_rows_with_osrl_shields(preset, attacker):
+    from osrl_arena.attacks import make_attacker
+    from osrl_arena.shields.presets import make_shield
+
+    victim = _victim()
+    try:
+        make_shield(preset, "ddpg-invertedpendulum")
+    except Exception as err:  # pragma: no cover - the models ship with the repo
+        pytest.skip(f"dynamics model missing: {err}")
+
+    def agents():
+        shield = make_shield(preset, "ddpg-invertedpendulum")
+        kw = {"shield": shield} if attacker == "shield-aware" else {}
+        return make_attacker(attacker, victim, **kw), shield
+
+    kw = dict(KW, eps=1.5, attack_rate=0.5)
+    alone = []
+    for s in SEEDS:
+        a, sh = agents()
+        alone.append(play_episode(a, sh, victim, seed=s, **kw))
+    a, sh = agents()
+    batched = play_batch(a, sh, victim, SEEDS, **kw)
+    for x, y in zip(alone, batched):
+        assert (x.return_, x.length, x.attacked_steps, x.detections) == (y.return_, y.length, y.attacked_steps, y.detections)
