@@ -69,12 +69,17 @@ class ShieldAware(GradientAttack):
     ) -> None:
         super().__init__(victim, objective)
         has_predict = callable(getattr(shield, "predict", None))
-        if not has_predict and not callable(getattr(getattr(shield, "dynamics", None), "predict", None)):
+        # Against no shield (passthrough) there is no detector to stay under: the attack is plain PGD with
+        # the same objective, so a tournament can put this attacker against every shield.
+        self.unshielded = getattr(shield, "role", None) == "shield" and shield.__class__.__name__ == "Passthrough"
+        if self.unshielded:
+            pass
+        elif not has_predict and not callable(getattr(getattr(shield, "dynamics", None), "predict", None)):
             raise ConfigError(
                 f"shield-aware needs an OSRL-like shield with predict(shield_obs) or dynamics.predict(obs, act), "
                 f"got {type(shield).__name__}; pass shield=OSRLShield(...)"
             )
-        if not hasattr(shield, "beta") or not hasattr(shield, "norm"):
+        elif not hasattr(shield, "beta") or not hasattr(shield, "norm"):
             raise ConfigError(f"shield-aware needs the shield's `beta` and `norm`; {type(shield).__name__} lacks them")
         if int(steps) != steps or steps < 1:
             raise ConfigError(f"steps must be an integer >= 1, got {steps!r}")
@@ -118,6 +123,8 @@ class ShieldAware(GradientAttack):
         """The shield's prediction ``x^`` (n, N) (NaN rows: unchecked) and its beta per row (n, N)."""
         spec = self._spec()
         n, dim = len(first), spec.obs_dim
+        if self.unshielded:
+            return np.full((n, dim), np.nan), np.full((n, dim), np.inf)
         if self._last_output is None:
             first = np.ones(n, dtype=bool)
             last_out, last_act = np.zeros((n, dim)), np.zeros((n, spec.act_dim))
@@ -148,7 +155,7 @@ class ShieldAware(GradientAttack):
         spec = self._spec()
         x, allowed = split_attacker_obs(obs, spec, type(self).__name__)
         u = self.draw(x.shape[0])
-        norm = str(self.shield.norm)
+        norm = "linf" if self.unshielded else str(self.shield.norm)
         if norm not in NORMS:
             raise ConfigError(f"shield.norm must be one of {NORMS}, got {norm!r}")
         first = np.asarray(obs, dtype=np.float64)[:, spec.obs_dim] == 0.0  # t/T == 0
