@@ -1,0 +1,112 @@
+"""Tournaments: resumable after SIGKILL, identical rows on the local and Ray backends, export."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from osrl_arena.tournament.config import parse
+from osrl_arena.tournament.runner import run_tournament
+from osrl_arena.tournament.store import Store, export
+
+# Cheap cells: a random victim falls within a few dozen steps; still a real grid of attacker x shield.
+CONFIG = textwrap.dedent("""
+    name = "kill-test"
+    episodes = 3
+    seed = 7
+
+    [[block]]
+    task = "InvertedPendulum-v5"
+    victims = ["ddpg-invertedpendulum"]
+    attackers = ["none", "uniform", "fgsm-action"]
+    shields = ["passthrough", "osrl-paper"]
+    eps = [0.3, 1.5]
+    attack_rates = [0.5, 1.0]
+    max_episode_steps = 60
+""")
+
+ROW_COLUMNS = None  # every column: rows hold nothing that varies between runs
+
+
+def _rows(db) -> pd.DataFrame:
+    return Store(db).episodes().reset_index(drop=True)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    import tomllib
+
+    db = tmp_path_factory.mktemp("ref") / "ref.db"
+    t = parse(tomllib.loads(CONFIG))
+    summary = run_tournament(t, str(db), workers=1, progress=False)
+    assert summary["episodes"] == len(t.cells) * t.episodes
+    return db, t
+
+
+def test_sigkill_at_a_random_point_then_resume_gives_the_uninterrupted_rows(reference, tmp_path):
+    ref_db, t = reference
+    cfg = tmp_path / "t.toml"
+    cfg.write_text(CONFIG)
+    db = tmp_path / "killed.db"
+    cmd = [sys.executable, "-m", "osrl_arena.cli", "tournament", str(cfg), "--db", str(db), "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    # Kill once some but not all cells are in the store (a random point of the run).
+    rng = np.random.default_rng(int(time.time()))
+    target = int(rng.integers(1, len(t.cells) - 1))
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if db.exists():
+            try:
+                n = Store(db).conn.execute("SELECT COUNT(DISTINCT cell) FROM cells").fetchone()[0]
+            except Exception:
+                n = 0
+            if n >= target:
+                break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = len(_rows(db)) if db.exists() else 0
+    assert partial < len(t.cells) * t.episodes, "the run finished before it could be killed"
+    rerun = subprocess.run(cmd, capture_output=True, text=True)
+    assert rerun.returncode == 0, rerun.stderr
+    pd.testing.assert_frame_equal(_rows(db), _rows(ref_db))
+    # And a third run plays nothing.
+    again = run_tournament(t, str(db), workers=1, progress=False)
+    assert again["cells_played"] == 0 and again["cells_skipped"] == len(t.cells)
+
+
+def test_ray_backend_gives_the_same_rows(reference, tmp_path):
+    pytest.importorskip("ray")
+    ref_db, t = reference
+    db = tmp_path / "ray.db"
+    run_tournament(t, str(db), backend="ray", workers=2, progress=False)
+    pd.testing.assert_frame_equal(_rows(db), _rows(ref_db))
+
+
+def test_local_pool_gives_the_same_rows(reference, tmp_path):
+    ref_db, t = reference
+    db = tmp_path / "pool.db"
+    run_tournament(t, str(db), workers=2, progress=False)
+    pd.testing.assert_frame_equal(_rows(db), _rows(ref_db))
+
+
+def test_rows_have_every_coordinate_and_export(reference, tmp_path):
+    ref_db, t = reference
+    df = _rows(ref_db)
+    for col in ("task", "victim", "attacker", "shield", "eps", "attack_rate", "schedule", "episode", "seed", "return",
+                "length", "attacked_steps", "detections", "victim_sha256", "shield_sha256", "versions"):
+        assert col in df.columns and df[col].notna().all()
+    assert (df.loc[df.attacker == "none", "attacked_steps"] == 0).all()
+    for suffix in (".csv", ".parquet", ".json"):
+        out = export(ref_db, tmp_path / f"rows{suffix}")
+        assert out.stat().st_size > 0
+    back = pd.read_csv(tmp_path / "rows.csv")
+    assert len(back) == len(df)
