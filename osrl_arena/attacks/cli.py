@@ -54,7 +54,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _add_ship_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--which", choices=("best", "final"),
-                        help="ship best/model.zip (the lowest periodic victim return; default if any) or final.zip")
+                        help="ship final.zip (default once the run has finished) or best/model.zip (lowest periodic victim return)")
     parser.add_argument("--ship-episodes", type=int, default=20,
                         help="seeded episodes of the card's evaluation (default: 20)")
     parser.add_argument("--policies", type=Path, help="destination folder (default: $OSRL_ARENA_POLICIES or policies/)")

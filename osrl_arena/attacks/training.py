@@ -491,7 +491,10 @@ def _verify_with_sb3(zip_path: Path, attacker: Any, cfg: AttackerTrainConfig, no
 
 def _shipped_model(run: Path, which: str | None) -> tuple[str, Path, int, float, dict[str, Any] | None]:
     """``(which, model zip, timesteps, wall s, normalisation stats)`` of a run's best or final model."""
-    which = which or ("best" if (run / "best" / "model.zip").exists() else "final")
+    # Final by default: the periodic evaluation (a few episodes) saturates early, and its ties keep the
+    # earliest model; on InvertedPendulum at eps 0.03 the final model held the victim to 10 over 20
+    # episodes where the "best" one (at a third of the steps) held it to 82.
+    which = which or ("final" if (run / "final.zip").exists() else "best")
     if which == "best":
         model_zip, score = run / "best" / "model.zip", run / "best" / "score.json"
         if not model_zip.is_file() or not score.is_file():
@@ -530,7 +533,7 @@ def ship_attacker(
     Args:
         run: a ``train-attacker`` run folder.
         name: the attacker's name, ``[A-Za-z0-9][A-Za-z0-9._-]*``; ``attacker-<victim>-...`` by convention.
-        which: ``best`` (lowest periodic victim return; default when there is one) or ``final``.
+        which: ``final`` (default, when the run has finished) or ``best`` (lowest periodic victim return).
         episodes: evaluation episodes for the card.
         policies: destination folder (default :func:`osrl_arena.victims.sb3.policies_dir`).
         overwrite: replace an attacker of the same name.
