@@ -23,6 +23,13 @@ role                  observation                                               
 ====================  ===============================================================  ==============
 
 The attacker's action is scaled by eps: x~ = clip(x + eps * clip(a, -1, 1), low, high).
+
+Batch invariance: the arena calls an agent on at least ``osrl_arena.env.play.MIN_ROWS`` rows (padding
+a single env's batch by repeating its row, with padding RNG seeds), because this machine's SGEMM gives
+bit-identical rows only for batches of 15 rows or more. So an episode gives exactly the same numbers alone
+or among many envs. An agent whose rows are computed independently by construction (plain numpy, no matrix
+products across rows) sets ``pad_batches = False`` and is called on the real rows only. Every agent must
+treat its rows independently: no reduction across rows may feed back into a row's action.
 """
 
 from __future__ import annotations
