@@ -56,8 +56,15 @@ class SADDPG(DDPG):
         pgd_steps: int = 5,
         ramp_fraction: float = 0.5,
         total_for_ramp: int = 1_000_000,
+        sa_eps_unit: str = "raw",
         **kwargs: Any,
     ) -> None:
+        if sa_eps_unit not in ("raw", "std"):
+            raise ValueError(f"sa_eps_unit must be 'raw' or 'std', got {sa_eps_unit!r}")
+        # "std": eps in units of each feature's standard deviation over the replay buffer, as SA-DDPG's
+        # code perturbs normalised states; "raw": the task's own units (the OSRL paper's Definition 1).
+        self.sa_eps_unit = sa_eps_unit
+        self._obs_std: th.Tensor | None = None
         if sa_eps <= 0:
             raise ValueError(f"sa_eps must be > 0, got {sa_eps}")
         if kappa < 0:
@@ -73,9 +80,20 @@ class SADDPG(DDPG):
         ramp = max(1.0, self.ramp_fraction * self.total_for_ramp)
         return self.sa_eps * min(1.0, self.num_timesteps / ramp)
 
+    def feature_eps(self) -> th.Tensor | float:
+        """The current eps per feature (raw units)."""
+        eps = self.current_eps()
+        if self.sa_eps_unit == "raw":
+            return eps
+        if self._obs_std is None or self._n_updates % 1000 == 0:
+            buf = self.replay_buffer
+            n = buf.buffer_size if buf.full else buf.pos
+            self._obs_std = th.as_tensor(buf.observations[:n].reshape(n * buf.n_envs, -1).std(axis=0), dtype=th.float32)
+        return eps * self._obs_std
+
     def smoothness_loss(self, obs: th.Tensor) -> th.Tensor:
         """kappa * mean over the batch of max_delta ||pi(s + delta) - pi(s)||^2 (PGD inner max)."""
-        eps = self.current_eps()
+        eps = self.feature_eps()
         with th.no_grad():
             clean = self.actor(obs)
         delta = (th.rand_like(obs) * 2 - 1) * eps
@@ -84,7 +102,7 @@ class SADDPG(DDPG):
             delta.requires_grad_(True)
             dev = (self.actor(obs + delta) - clean).pow(2).sum()
             (grad,) = th.autograd.grad(dev, delta)
-            delta = (delta.detach() + step * grad.sign()).clamp(-eps, eps)
+            delta = th.maximum(th.minimum(delta.detach() + step * grad.sign(), th.as_tensor(eps)), -th.as_tensor(eps))
         return self.kappa * (self.actor(obs + delta.detach()) - self.actor(obs)).pow(2).sum(dim=1).mean()
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
@@ -138,6 +156,7 @@ class VictimTrainConfig:
     torch_threads: int = 1
     # SA-DDPG only.
     sa_eps: float | None = None
+    sa_eps_unit: str = "raw"
     kappa: float = 1.0
     pgd_steps: int = 5
 
@@ -176,6 +195,7 @@ def _make_model(cfg: VictimTrainConfig, env: gym.Env, tb: str) -> Any:
     return SADDPG(
         action_noise=noise,
         sa_eps=float(cfg.sa_eps),  # type: ignore[arg-type]
+        sa_eps_unit=cfg.sa_eps_unit,
         kappa=cfg.kappa,
         pgd_steps=cfg.pgd_steps,
         total_for_ramp=cfg.timesteps,
