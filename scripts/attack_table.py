@@ -15,10 +15,12 @@ def main() -> None:
     g = df.groupby(["task", "victim", "shield", "eps", "schedule", "attack_rate", "attacker"]).agg(
         mean=("return", "mean"), std=("return", "std"), n=("return", "size"),
         attacked=("attacked_steps", "sum"), detections=("detections", "sum"), steps=("length", "sum"),
+        true_pos=("detected_attacked", "sum"),
     )
     g["attacked_rate"] = g.attacked / g.steps
-    g["detected_of_attacked"] = g.detections / g.attacked.where(g.attacked > 0)
-    print(g.drop(columns=["attacked", "detections", "steps"]).round(3).to_string())
+    g["detections_rate"] = g.detections / g.steps  # the shield fired, attacked step or not
+    g["tpr"] = g.true_pos / g.attacked.where(g.attacked > 0)  # attacked steps the shield caught
+    print(g.drop(columns=["attacked", "detections", "steps", "true_pos"]).round(3).to_string())
 
 
 if __name__ == "__main__":

@@ -108,4 +108,4 @@ def test_batched_rows_equal_aec_rows_with_osrl_shields(preset, attacker):
     a, sh = agents()
     batched = play_batch(a, sh, victim, SEEDS, **kw)
     for x, y in zip(alone, batched):
-        assert (x.return_, x.length, x.attacked_steps, x.detections) == (y.return_, y.length, y.attacked_steps, y.detections)
+        assert (x.return_, x.length, x.attacked_steps, x.detections, x.detected_attacked) == (y.return_, y.length, y.attacked_steps, y.detections, y.detected_attacked)

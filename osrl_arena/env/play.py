@@ -68,6 +68,9 @@ class EpisodeRecord:
     attacked_steps: int
     detections: int
     terminated: bool
+    #: Steps both attacked and detected (the shield's true positives); ``detections`` counts every step on
+    #: which the shield changed the observation, attacked or not.
+    detected_attacked: int = 0
     trajectory: dict[str, np.ndarray] | None = field(default=None, repr=False)
 
 
@@ -101,7 +104,7 @@ def play_episode(
         agent.reset(padded_seeds([seeds[role]], agent))
     observers = [a for a in agents.values() if _overrides_observe(a)]
     arena.reset(seed=seeds["env"])
-    total, attacked, detected, length, terminated = 0.0, 0, 0, 0, False
+    total, attacked, detected, length, terminated, true_pos = 0.0, 0, 0, 0, False, 0
     traj: dict[str, list] = {k: [] for k in ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "reward", "attacked", "detected")}
     while True:
         role = arena.agent_selection
@@ -117,6 +120,7 @@ def play_episode(
             length += 1
             attacked += info["attacked"]
             detected += info["detected"]
+            true_pos += info["attacked"] and info["detected"]
             if observers:
                 one = {k: np.asarray(v)[None] for k, v in info.items()}
                 padded = {k: pad_rows(v) for k, v in one.items()}
@@ -137,6 +141,7 @@ def play_episode(
         attacked_steps=int(attacked),
         detections=int(detected),
         terminated=bool(terminated),
+        detected_attacked=int(true_pos),
         trajectory={k: np.asarray(v) for k, v in traj.items()} if record_trajectory else None,
     )
 

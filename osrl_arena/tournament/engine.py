@@ -70,6 +70,7 @@ def play_batch(
     lengths = np.zeros(n, dtype=np.int64)
     attacked = np.zeros(n, dtype=np.int64)
     detected = np.zeros(n, dtype=np.int64)
+    true_pos = np.zeros(n, dtype=np.int64)
     terminated = np.zeros(n, dtype=bool)
     last_info: list[dict[str, Any] | None] = [None] * n
 
@@ -88,6 +89,7 @@ def play_batch(
             lengths[i] += 1
             attacked[i] += info["attacked"]
             detected[i] += info["detected"]
+            true_pos[i] += info["attacked"] and info["detected"]
             last_info[i] = info
             if env.terminations["victim"] or env.truncations["victim"]:
                 live[i] = False
@@ -111,6 +113,7 @@ def play_batch(
             attacked_steps=int(attacked[i]),
             detections=int(detected[i]),
             terminated=bool(terminated[i]),
+            detected_attacked=int(true_pos[i]),
         )
         for i in range(n)
     ]

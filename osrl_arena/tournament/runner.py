@@ -137,6 +137,7 @@ def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]
             "length": rec.length,
             "attacked_steps": rec.attacked_steps,
             "detections": rec.detections,
+            "detected_attacked": rec.detected_attacked,
             "terminated": int(rec.terminated),
         }
         for ep, rec in zip(episodes, records)

@@ -34,6 +34,7 @@ COLUMNS = (
     ("length", "INTEGER"),
     ("attacked_steps", "INTEGER"),
     ("detections", "INTEGER"),
+    ("detected_attacked", "INTEGER"),
     ("terminated", "INTEGER"),
     ("victim_sha256", "TEXT"),
     ("shield_id", "TEXT"),
@@ -57,6 +58,10 @@ class Store:
             cols = ", ".join(f'"{c}" {t}' for c, t in COLUMNS)
             key = ", ".join(f'"{c}"' for c in KEY)
             self.conn.execute(f"CREATE TABLE IF NOT EXISTS episodes ({cols}, PRIMARY KEY ({key}))")
+            have = {row[1] for row in self.conn.execute("PRAGMA table_info(episodes)")}
+            for c, t in COLUMNS:  # a store written by an older version: add the new columns (NULL there)
+                if c not in have:
+                    self.conn.execute(f'ALTER TABLE episodes ADD COLUMN "{c}" {t}')
             self.conn.execute(
                 "CREATE TABLE IF NOT EXISTS cells (tournament TEXT, cell TEXT, episodes INTEGER, wall_s REAL, "
                 "backend TEXT, played_at TEXT DEFAULT CURRENT_TIMESTAMP)"
