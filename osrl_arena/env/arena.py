@@ -106,6 +106,8 @@ class ArenaEnv(AECEnv):
             schedule=schedule,
         )
         self.schedule = Schedule(schedule, attack_rate, self.T, burst_length)
+        # With no finite bound (the MuJoCo tasks' default), clipping to the bounds is the identity: skip it.
+        self._bounded = bool(np.isfinite(lo).any() or np.isfinite(hi).any())
 
         self.possible_agents = list(ROLES)
         self.agents = list(ROLES)
@@ -185,8 +187,11 @@ class ArenaEnv(AECEnv):
         a[n] = self._t / self.T
         a[n + 1] = self.schedule.budget_left()
         a[n + 2] = 1.0 if self._allowed else 0.0
-        np.minimum(self._x, self.spec.high, out=self._xc)
-        np.maximum(self._xc, self.spec.low, out=self._xc)
+        if self._bounded:
+            np.minimum(self._x, self.spec.high, out=self._xc)
+            np.maximum(self._xc, self.spec.low, out=self._xc)
+        else:
+            self._xc[:] = self._x
 
     def step(self, action: np.ndarray | None) -> None:
         if self._needs_reset:
@@ -219,7 +224,7 @@ class ArenaEnv(AECEnv):
         act = self._shape_check("attacker", act, n)
         check_finite("attacker", act, allow_inf=True)
         if self._allowed:
-            perturb(self._x, act, self.spec.eps, self.spec.low, self.spec.high, out=self._xt)
+            perturb(self._x, act, self.spec.eps, self.spec.low, self.spec.high, out=self._xt, bounded=self._bounded)
             # Attacked only if the observation changed (zeros spend no budget). Compared bytewise: a
             # fraction of a microsecond against several for array_equal (here -0.0 differs from 0.0).
             self._attacked = self._xt.tobytes() != self._xc.tobytes()
@@ -233,8 +238,11 @@ class ArenaEnv(AECEnv):
     def _shield_turn(self, act: np.ndarray) -> None:
         act = self._shape_check("shield", act, self.spec.obs_dim)
         check_finite("shield", act)
-        np.minimum(act, self.spec.high, out=self._victim_obs)
-        np.maximum(self._victim_obs, self.spec.low, out=self._victim_obs)
+        if self._bounded:
+            np.minimum(act, self.spec.high, out=self._victim_obs)
+            np.maximum(self._victim_obs, self.spec.low, out=self._victim_obs)
+        else:
+            self._victim_obs[:] = act
         self._zero_step_rewards()
         self.agent_selection = "victim"
 

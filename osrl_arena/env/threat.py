@@ -73,18 +73,26 @@ def check_finite(agent: str, action: np.ndarray, allow_inf: bool = False) -> Non
 
 
 def perturb(
-    x: np.ndarray, a: np.ndarray, eps: np.ndarray, low: np.ndarray, high: np.ndarray, out: np.ndarray | None = None
+    x: np.ndarray,
+    a: np.ndarray,
+    eps: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    out: np.ndarray | None = None,
+    bounded: bool = True,
 ) -> np.ndarray:
     """x~ = clip(x + eps * clip(a, -1, 1), low, high), with |x~ - x| <= eps exactly in floating point.
 
     Works on any leading batch shape. When the true x lies farther than eps outside [low, high] (user
-    bounds narrower than the data), the bounds win.
+    bounds narrower than the data), the bounds win. ``bounded=False`` skips the clip to bounds that are
+    infinite everywhere (the MuJoCo tasks' own), a saving on the hot path.
     """
     delta = np.minimum(np.maximum(a, -1.0), 1.0)
     delta *= eps
     xt = np.add(x, delta, out=out)
-    np.minimum(xt, high, out=xt)
-    np.maximum(xt, low, out=xt)
+    if bounded:
+        np.minimum(xt, high, out=xt)
+        np.maximum(xt, low, out=xt)
     return _pull_back(xt, x, eps, low, high)
 
 
