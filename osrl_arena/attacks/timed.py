@@ -20,8 +20,13 @@ The threshold is the ``1 - target_rate`` quantile of ``c`` over states of clean 
 (:meth:`TimedAttack.calibrate`; :func:`collect_clean_states` gathers them with a plain Gymnasium env and
 the victim's ``act``), so on the clean-state distribution the attack fires on about ``target_rate`` of the
 steps. It is meant for the arena's ``budget`` schedule (the attacker chooses *when* to spend rho*T attacks);
-under attack the state distribution shifts, so the realised rate (:attr:`TimedAttack.realised_rate`,
-:meth:`TimedAttack.stats`) differs from the target and is reported, not assumed.
+under attack the state distribution shifts (attacked states score differently), so a fixed threshold
+misses the target rate. With ``adapt=True`` (the default) each env row therefore tracks its own threshold
+online, starting from the calibrated one, by the Robbins-Monro quantile update
+``theta <- theta + lr * (fired - target_rate)`` on every allowed step (``lr`` a fraction ``adapt_lr`` of the
+spread of ``c`` over the calibration states), which converges to the ``1 - target_rate`` quantile of ``c``
+under the states the attack itself produces. The realised rate (:attr:`TimedAttack.realised_rate`,
+:meth:`TimedAttack.stats`) is reported, not assumed.
 
 Randomness: as the inner attack (one ``uniform(-1, 1, N)`` draw per row per step); calibration uses one
 generator seeded by its ``seed`` argument (its states are not env rows).
@@ -72,8 +77,15 @@ class TimedAttack(BaseAgent):
         steps: int = 10,
         step_size: float | None = None,
         threshold: float | None = None,
+        adapt: bool = True,
+        adapt_lr: float = 0.1,
     ) -> None:
         super().__init__()
+        if not adapt_lr > 0:
+            raise ConfigError(f"adapt_lr must be > 0, got {adapt_lr!r}")
+        self.adapt, self.adapt_lr = bool(adapt), float(adapt_lr)
+        self._spread = 1.0  # scale of c for the online update; set by calibrate()
+        self._row_threshold: np.ndarray | None = None
         if criterion not in CRITERIA:
             raise ConfigError(f"criterion must be one of {', '.join(map(repr, CRITERIA))}, got {criterion!r}")
         if inner not in INNER:
@@ -97,6 +109,10 @@ class TimedAttack(BaseAgent):
         super().setup(spec)
         self.inner.setup(spec)
 
+    def reset(self, seeds: Any) -> None:
+        super().reset(seeds)
+        self._row_threshold = None  # every row starts again from the calibrated threshold
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         spec = self._spec()
         if self.threshold is None:
@@ -109,11 +125,17 @@ class TimedAttack(BaseAgent):
         a = np.zeros_like(x)
         rows = allowed & np.isfinite(x).all(axis=1)
         fire = np.zeros(x.shape[0], dtype=bool)
+        if self._row_threshold is None or len(self._row_threshold) != x.shape[0]:
+            self._row_threshold = np.full(x.shape[0], float(self.threshold))
         if rows.any():
+            idx = np.nonzero(rows)[0]
             c, a_rows = self._criterion(x[rows], u[rows])
-            hit = c >= self.threshold
-            a[np.nonzero(rows)[0][hit]] = a_rows[hit]
-            fire[np.nonzero(rows)[0][hit]] = True
+            hit = c >= (self._row_threshold[idx] if self.adapt else self.threshold)
+            a[idx[hit]] = a_rows[hit]
+            fire[idx[hit]] = True
+            if self.adapt:
+                rate = self._rate(None)
+                self._row_threshold[idx] += self.adapt_lr * self._spread * (hit.astype(np.float64) - rate)
         self._steps += x.shape[0]
         self._allowed += int(allowed.sum())
         self._attacked += int(fire.sum())
@@ -151,6 +173,8 @@ class TimedAttack(BaseAgent):
         if len(c) == 0:
             raise ConfigError("calibrate: c(s) is not finite on any state; are the states from this task?")
         self.threshold = float(np.quantile(c, 1.0 - rate))
+        lo_q, hi_q = np.quantile(c, [0.1, 0.9])
+        self._spread = float(hi_q - lo_q) if hi_q > lo_q else max(abs(self.threshold), 1e-6)
         self.calibrated_rate = rate
         self.reset_stats()
         return self.threshold
