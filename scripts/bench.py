@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from osrl_arena import Passthrough, play_episode
+from osrl_arena import play_episode
 from osrl_arena.attacks import make_attacker
 from osrl_arena.dynamics.models import MLPDynamics
 from osrl_arena.env.arena import ArenaEnv

@@ -27,7 +27,7 @@ import gymnasium as gym
 import torch
 
 from osrl_arena.attacks.training import AttackerTrainConfig, make_vec_env
-from osrl_arena.victims.sb3 import load_victim, policies_dir, ship_victim
+from osrl_arena.victims.sb3 import policies_dir, ship_victim
 
 SHIPPED = {"InvertedPendulum-v5": "ddpg-invertedpendulum", "Hopper-v5": "ddpg-hopper"}
 

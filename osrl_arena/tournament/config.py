@@ -90,7 +90,8 @@ class Tournament:
 
 def _type_name(kind: Any) -> str:
     kinds = kind if isinstance(kind, tuple) else (kind,)
-    return " or ".join({str: "a string", int: "an integer", float: "a number", list: "a list"}[k] for k in kinds)
+    names = {str: "a string", int: "an integer", float: "a number", list: "a list", dict: "a table"}
+    return " or ".join(names[k] for k in kinds)
 
 
 def _check_type(field: str, value: Any, kind: Any) -> None:

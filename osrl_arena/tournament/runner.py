@@ -82,7 +82,6 @@ def build_agents(cell: Cell, spec: Any) -> tuple[Any, Any, Any, dict[str, str]]:
     for agent in (victim, shield, attacker):
         agent.setup(spec)
     if hasattr(attacker, "calibrate") and getattr(attacker, "threshold", 0) is None:
-        from osrl_arena.attacks.timed import collect_clean_states
 
         states = _clean_states(cell.victim, cell.task, cell.max_episode_steps)
         attacker.calibrate(states, seed=TIMED_CALIBRATION_SEED)
