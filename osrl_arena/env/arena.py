@@ -129,6 +129,7 @@ class ArenaEnv(AECEnv):
         self._x = np.zeros(n)
         self._xt = np.zeros(n)
         self._xc = np.zeros(n)  # the true observation clipped into the bounds
+        self._work = (np.zeros(n), np.zeros(n, dtype=bool))  # scratch of the threat model
         self._rng = np.random.default_rng()
         self._t = 0
         self._allowed = False
@@ -202,7 +203,8 @@ class ArenaEnv(AECEnv):
             return
         if action is None:
             raise ArenaActionError(f"agent {agent!r} passed action None on a live step; pass an array")
-        act = np.array(action, dtype=np.float64)  # a copy: the victim's is clipped in place and kept
+        # The victim's action is clipped in place and kept in the infos: copy it; the others are only read.
+        act = np.array(action, dtype=np.float64) if agent == "victim" else np.asarray(action, dtype=np.float64)
         self._cumulative_rewards[agent] = 0.0
         if agent == "attacker":
             self._attacker_turn(act)
@@ -224,7 +226,10 @@ class ArenaEnv(AECEnv):
         act = self._shape_check("attacker", act, n)
         check_finite("attacker", act, allow_inf=True)
         if self._allowed:
-            perturb(self._x, act, self.spec.eps, self.spec.low, self.spec.high, out=self._xt, bounded=self._bounded)
+            perturb(
+                self._x, act, self.spec.eps, self.spec.low, self.spec.high, out=self._xt, bounded=self._bounded,
+                work=self._work,
+            )
             # Attacked only if the observation changed (zeros spend no budget). Compared bytewise: a
             # fraction of a microsecond against several for array_equal (here -0.0 differs from 0.0).
             self._attacked = self._xt.tobytes() != self._xc.tobytes()

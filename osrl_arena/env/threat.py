@@ -80,19 +80,31 @@ def perturb(
     high: np.ndarray,
     out: np.ndarray | None = None,
     bounded: bool = True,
+    work: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """x~ = clip(x + eps * clip(a, -1, 1), low, high), with |x~ - x| <= eps exactly in floating point.
 
     Works on any leading batch shape. When the true x lies farther than eps outside [low, high] (user
     bounds narrower than the data), the bounds win. ``bounded=False`` skips the clip to bounds that are
-    infinite everywhere (the MuJoCo tasks' own), a saving on the hot path.
+    infinite everywhere (the MuJoCo tasks' own), a saving on the hot path; ``work`` (a float and a bool
+    array of x's shape) avoids temporaries.
     """
-    delta = np.minimum(np.maximum(a, -1.0), 1.0)
+    if work is not None:
+        delta, mask = work
+        np.maximum(a, -1.0, out=delta)
+        np.minimum(delta, 1.0, out=delta)
+    else:
+        delta = np.minimum(np.maximum(a, -1.0), 1.0)
     delta *= eps
     xt = np.add(x, delta, out=out)
     if bounded:
         np.minimum(xt, high, out=xt)
         np.maximum(xt, low, out=xt)
+    if work is not None:
+        np.subtract(xt, x, out=delta)
+        np.abs(delta, out=delta)
+        if not np.greater(delta, eps, out=mask).any():
+            return xt
     return _pull_back(xt, x, eps, low, high)
 
 
