@@ -8,9 +8,10 @@ case "${1:-A}" in
 A)
   $T --task InvertedPendulum-v5 --algo ddpg --timesteps 40000 --learning-starts 1000 --eval-every 5000 --run runs/victims/ddpg-invertedpendulum-s0
   $T --task InvertedPendulum-v5 --algo sa-ddpg --kappa 2.0 --timesteps 40000 --learning-starts 1000 --eval-every 5000 --run runs/victims/sa-ddpg-invertedpendulum-s0
+  $T --task InvertedPendulum-v5 --algo sa-ddpg --sa-eps 0.3 --sa-eps-unit std --kappa 2.0 --timesteps 40000 --learning-starts 1000 --eval-every 5000 --run runs/victims/sa-ddpg-std-invertedpendulum-s0
   $T --task Reacher-v5 --algo ddpg --timesteps 150000 --eval-every 10000 --eval-episodes 20 --run runs/victims/ddpg-reacher-s0
-  $T --task Reacher-v5 --algo sa-ddpg --timesteps 150000 --eval-every 10000 --eval-episodes 20 --run runs/victims/sa-ddpg-reacher-s0
-  $T --task Hopper-v5 --algo sa-ddpg --timesteps 1000000 --run runs/victims/sa-ddpg-hopper-s0
+  $T --task Reacher-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --timesteps 150000 --eval-every 10000 --eval-episodes 20 --run runs/victims/sa-ddpg-std-reacher-s0
+  $T --task Hopper-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --timesteps 1000000 --run runs/victims/sa-ddpg-std-hopper-s0
   ;;
 B)
   $T --task Hopper-v5 --algo ddpg --timesteps 1000000 --run runs/victims/ddpg-hopper-s0

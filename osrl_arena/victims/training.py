@@ -20,7 +20,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -291,6 +291,9 @@ def train_victim(cfg: VictimTrainConfig, run: Path) -> Path:
     cfg_file = run / "config.json"
     if cfg_file.exists():
         saved = json.loads(cfg_file.read_text())
+        # A run made before a field existed ran with that field's default.
+        defaults = {f.name: f.default for f in fields(VictimTrainConfig) if f.default is not MISSING}
+        saved = {**{k: v for k, v in defaults.items() if k not in saved}, **saved}
         # A run may be extended (more timesteps) or checkpointed differently; anything else is another run.
         free = ("timesteps", "checkpoint_every", "eval_every")
         if {k: v for k, v in saved.items() if k not in free} != {
