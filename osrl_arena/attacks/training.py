@@ -632,11 +632,9 @@ def ship_attacker(
         "beats_uniform": bool(learned.mean() < uniform.mean()),
     }
     text = json.dumps(card, indent=1, allow_nan=False) + "\n"
-    # Both under temporary names, then renamed: a crash never leaves a zip without its card.
-    for path, blob in ((zip_out, slim), (card_out, text.encode())):
-        tmp_path = path.with_name(f".{path.name}.tmp")
-        tmp_path.write_bytes(blob)
-        os.replace(tmp_path, path)
+    from osrl_arena.artifacts import write_atomically
+
+    write_atomically(((zip_out, slim), (card_out, text.encode())))
     return card_out
 
 

@@ -14,7 +14,6 @@ import hashlib
 import io
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
@@ -22,14 +21,11 @@ import torch
 
 from osrl_arena.dynamics.models import KINDS, DynamicsModel, build_model
 from osrl_arena.errors import ArtifactError
+from osrl_arena.artifacts import policies_dir
 
 CARD_FORMAT = "osrl-arena/dynamics-card-v1"
 
 
-def policies_dir() -> Path:
-    """``$OSRL_ARENA_POLICIES`` if set, else ``policies/`` at the repository root."""
-    env = os.environ.get("OSRL_ARENA_POLICIES")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "policies"
 
 
 def artifact_stem(victim: str, kind: str, directory: str | Path | None = None) -> Path:

@@ -11,7 +11,6 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
-import platform
 import signal
 import sys
 import time
@@ -31,28 +30,10 @@ TIMED_CALIBRATION_SEED = 2**20
 
 @lru_cache(maxsize=1)
 def package_versions() -> str:
-    import gymnasium
-    import mujoco
-    import numpy
-    import pettingzoo
-    import stable_baselines3
-    import torch
+    """The versions a result row records, as sorted JSON (one string per run)."""
+    from osrl_arena.artifacts import package_versions as versions
 
-    import osrl_arena
-
-    return json.dumps(
-        {
-            "osrl_arena": osrl_arena.__version__,
-            "torch": torch.__version__,
-            "stable_baselines3": stable_baselines3.__version__,
-            "gymnasium": gymnasium.__version__,
-            "pettingzoo": pettingzoo.__version__,
-            "mujoco": mujoco.__version__,
-            "numpy": numpy.__version__,
-            "python": platform.python_version(),
-        },
-        sort_keys=True,
-    )
+    return json.dumps(versions(), sort_keys=True)
 
 
 @lru_cache(maxsize=32)

@@ -62,14 +62,12 @@ import json
 import math
 import os
 import pickle
-import platform
 import re
 import tempfile
 import zipfile
 import zlib
 from dataclasses import dataclass
 from functools import lru_cache
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Literal, Mapping, Sequence
 
@@ -78,7 +76,15 @@ import torch
 from torch import nn
 
 from osrl_arena.agents import ArenaSpec, BaseAgent
+from osrl_arena.artifacts import package_versions, policies_dir, write_atomically
 from osrl_arena.errors import ArtifactError
+
+VICTIM_CARD_PACKAGES = ("torch", "stable_baselines3", "gymnasium", "mujoco", "numpy")
+
+
+def _versions() -> dict[str, str]:
+    return package_versions(VICTIM_CARD_PACKAGES)
+
 
 ALGOS = ("ddpg", "sa-ddpg", "td3", "sac", "ppo", "a2c")
 """Algorithm names a card may carry (``sa-ddpg`` is DDPG with SA-DDPG's regulariser: same network)."""
@@ -120,12 +126,6 @@ _CARD_FORMAT = "osrl_arena victim card v1"
 # --------------------------------------------------------------------------------------------- locations
 
 
-def policies_dir() -> Path:
-    """The folder of shipped victims: ``$OSRL_ARENA_POLICIES`` if set, else ``policies/`` of the repo."""
-    env = os.environ.get("OSRL_ARENA_POLICIES")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[2] / "policies"
 
 
 def shipped_victims(policies: Path | None = None) -> list[str]:
@@ -898,16 +898,6 @@ def _slim_zip(art: _Artifact) -> bytes:
     return out.getvalue()
 
 
-def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for dist in ("torch", "stable_baselines3", "gymnasium", "mujoco", "numpy"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = "not installed"
-    return out
-
-
 _SB3_CLASSES = {"ddpg": "DDPG", "sa-ddpg": "DDPG", "td3": "TD3", "sac": "SAC", "ppo": "PPO", "a2c": "A2C"}
 
 
@@ -1053,11 +1043,7 @@ def ship_victim(
         }
     )
     text = json.dumps(card, indent=1, allow_nan=False) + "\n"
-    # Write both under temporary names, then rename: a crash never leaves a zip without its card.
-    for path, blob in ((zip_out, slim), (card_out, text.encode())):
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_bytes(blob)
-        os.replace(tmp, path)
+    write_atomically(((zip_out, slim), (card_out, text.encode())))
     return card_out
 
 

@@ -1,0 +1,39 @@
+"""What every shipped artifact shares: where they live, the package versions a card records, and an
+atomic write of an artifact with its card."""
+
+from __future__ import annotations
+
+import os
+import platform
+from importlib import metadata
+from pathlib import Path
+from typing import Iterable
+
+#: Packages whose versions a card or a result row records.
+RECORDED_PACKAGES = ("osrl_arena", "torch", "stable_baselines3", "gymnasium", "pettingzoo", "mujoco", "numpy")
+
+
+def policies_dir() -> Path:
+    """The folder of shipped artifacts: ``$OSRL_ARENA_POLICIES`` if set, else ``policies/`` of the repo."""
+    env = os.environ.get("OSRL_ARENA_POLICIES")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / "policies"
+
+
+def package_versions(packages: Iterable[str] = RECORDED_PACKAGES) -> dict[str, str]:
+    """Python's and ``packages``' versions ("not installed" for a missing one)."""
+    out = {"python": platform.python_version()}
+    for dist in packages:
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+def write_atomically(files: Iterable[tuple[Path, bytes]]) -> None:
+    """Write each (path, bytes) under a temporary name, then rename: a crash never leaves half a file, nor
+    (written in order, the card last) an artifact whose card is missing."""
+    for path, blob in files:
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_bytes(blob)
+        os.replace(tmp, path)
