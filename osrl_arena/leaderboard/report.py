@@ -144,7 +144,11 @@ def figure5(
             if lab not in labels:
                 handles.append(h)
                 labels.append(lab)
-    fig.legend(handles, labels, loc="outside lower center", ncols=min(len(labels), 6), title="defender (victim+shield)")
+    # As many columns as the labels fit across the figure (about 10 characters an inch at this font size):
+    # long victim+shield labels in six columns would run off both edges.
+    per_col = max((len(lab) for lab in labels), default=1) + 6
+    ncols = max(1, min(len(labels), 6, int(fig.get_figwidth() * 10 // per_col)))
+    fig.legend(handles, labels, loc="outside lower center", ncols=ncols, title="defender (victim+shield)")
     fig.suptitle(f"{task}: return vs attack rate (OSRL paper, Figure 5)", fontsize=11)
     return fig
 
