@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import difflib
 import importlib
+from functools import lru_cache
 from typing import Any
 
 from osrl_arena.errors import ConfigError
@@ -96,3 +97,32 @@ def make_attacker(name: str, victim: Any = None, **kw: Any) -> Any:
 
         agent = InBounds(agent)
     return agent
+
+
+#: Clean states a strategically-timed attacker's threshold is calibrated on, and their seed. Fixed (not the
+#: episode's seed), so a match gives the same numbers from ``osrl-arena play`` and from a tournament.
+TIMED_CALIBRATION_STATES = 4000
+TIMED_CALIBRATION_SEED = 2**20
+
+
+@lru_cache(maxsize=16)
+def _clean_states(victim: Any, task: str, max_episode_steps: int) -> Any:
+    from osrl_arena.attacks.timed import collect_clean_states
+
+    return collect_clean_states(
+        victim, task, TIMED_CALIBRATION_STATES, seed=TIMED_CALIBRATION_SEED, max_episode_steps=max_episode_steps or None
+    )
+
+
+def make_opponents(attacker_name: str, shield_name: str, victim: Any, victim_name: str, spec: Any) -> tuple[Any, Any]:
+    """The ``(attacker, shield)`` of a match, set up for the arena ``spec``: the shield-aware attacker gets
+    the shield it adapts to, and a timed attacker is calibrated on clean states of the victim."""
+    from osrl_arena.shields.presets import make_shield
+
+    shield = make_shield(shield_name, victim_name)
+    attacker = make_attacker(attacker_name, victim, **({"shield": shield} if attacker_name == "shield-aware" else {}))
+    for agent in (shield, attacker):
+        agent.setup(spec)
+    if callable(getattr(attacker, "calibrate", None)) and getattr(attacker, "threshold", 0) is None:
+        attacker.calibrate(_clean_states(victim, spec.task, spec.max_episode_steps), seed=TIMED_CALIBRATION_SEED)
+    return attacker, shield

@@ -27,10 +27,6 @@ from typing import Any
 
 import numpy as np
 
-#: Clean states the timed attackers calibrate their threshold on (their quantile of the criterion).
-TIMED_CALIBRATION_STATES = 2000
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from osrl_arena.attacks.registry import ATTACKER_NAMES
     from osrl_arena.env.threat import SCHEDULES
@@ -64,22 +60,10 @@ def resolve(args: argparse.Namespace) -> tuple[Any, str, str]:
 
 
 def build_opponents(args: argparse.Namespace, victim: Any, victim_name: str, spec: Any) -> tuple[Any, Any]:
-    """``(attacker, shield)`` from ``--attacker`` and ``--shield``; ``spec``: the arena's ArenaSpec."""
-    from osrl_arena.attacks.registry import make_attacker
-    from osrl_arena.shields.presets import make_shield
+    """``(attacker, shield)`` from ``--attacker`` and ``--shield``, built as a tournament builds them."""
+    from osrl_arena.attacks.registry import make_opponents
 
-    shield = make_shield(args.shield, victim_name)
-    options = {"shield": shield} if args.attacker == "shield-aware" else {}
-    attacker = make_attacker(args.attacker, victim, **options)
-    if callable(getattr(attacker, "calibrate", None)) and getattr(attacker, "threshold", 0) is None:
-        # Timed attacks fire where a criterion beats its (1 - rate) quantile over clean states.
-        from osrl_arena.attacks.timed import collect_clean_states
-
-        attacker.setup(spec)
-        states = collect_clean_states(victim, spec.task, TIMED_CALIBRATION_STATES, seed=args.seed,
-                                      max_episode_steps=spec.max_episode_steps)
-        attacker.calibrate(states, seed=args.seed)
-    return attacker, shield
+    return make_opponents(args.attacker, args.shield, victim, victim_name, spec)
 
 
 def format_record(record: Any, victim: str, attacker: str, shield: str, eps: Any) -> str:

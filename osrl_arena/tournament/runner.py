@@ -23,9 +23,6 @@ from osrl_arena.tournament.engine import play_batch
 from osrl_arena.tournament.store import Store
 
 BACKENDS = ("local", "ray")
-#: States of clean runs that a strategically-timed attacker's threshold is calibrated on.
-TIMED_CALIBRATION_STATES = 4000
-TIMED_CALIBRATION_SEED = 2**20
 
 
 @lru_cache(maxsize=1)
@@ -53,39 +50,22 @@ def _file_sha256(path: str) -> str:
 
 def build_agents(cell: Cell, spec: Any) -> tuple[Any, Any, Any, dict[str, str]]:
     """The attacker, shield and victim of ``cell``, set up for the arena ``spec``, and their identities."""
-    from osrl_arena.attacks import make_attacker
-    from osrl_arena.shields.presets import get_preset, make_shield
+    from osrl_arena.attacks.registry import make_opponents
+    from osrl_arena.shields.presets import get_preset
 
     victim = _victim(cell.victim)
-    shield = make_shield(cell.shield, cell.victim)
-    kw: dict[str, Any] = {"shield": shield} if cell.attacker == "shield-aware" else {}
-    attacker = make_attacker(cell.attacker, victim, **kw)
-    for agent in (victim, shield, attacker):
-        agent.setup(spec)
-    if hasattr(attacker, "calibrate") and getattr(attacker, "threshold", 0) is None:
-
-        states = _clean_states(cell.victim, cell.task, cell.max_episode_steps)
-        attacker.calibrate(states, seed=TIMED_CALIBRATION_SEED)
-    preset = get_preset(cell.shield)
+    victim.setup(spec)
+    attacker, shield = make_opponents(cell.attacker, cell.shield, victim, cell.victim, spec)
     dyn = getattr(shield, "dynamics", None)
     shield_sha = getattr(dyn, "sha256", "") or getattr(shield, "sha256", "") or ""
     ids = {
         "victim_sha256": getattr(victim, "sha256", ""),
-        "shield_id": preset.id,
+        "shield_id": get_preset(cell.shield).id,
         "shield_sha256": str(shield_sha),
         "attacker_id": cell.attacker if not cell.attacker.startswith("learned:") else
         f"{cell.attacker}@{_file_sha256(cell.attacker[len('learned:'):])[:16]}",
     }
     return attacker, shield, victim, ids
-
-
-@lru_cache(maxsize=16)
-def _clean_states(victim: str, task: str, max_steps: int) -> Any:
-    from osrl_arena.attacks.timed import collect_clean_states
-
-    return collect_clean_states(
-        _victim(victim), task, TIMED_CALIBRATION_STATES, seed=TIMED_CALIBRATION_SEED, max_episode_steps=max_steps or None
-    )
 
 
 def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]) -> tuple[list[dict[str, Any]], float]:
