@@ -77,6 +77,25 @@ def test_infos_and_rewards_are_zero_sum():
     assert env.rewards["attacker"] == -env.rewards["victim"] == -env.rewards["shield"] != 0
 
 
+def test_a_steps_infos_survive_later_steps_and_resets():
+    """The infos hold this step's arrays; later steps and a reset must not write into them."""
+    env = osrl_arena.env(task="Hopper-v5", eps=1.0)
+    env.reset(seed=0)
+    kept = []
+    for t in range(3):
+        env.step(np.full(11, (-1.0) ** t))
+        env.step(env.observe("shield")[:11])
+        env.step(np.zeros(3))
+        info = env.infos["victim"]
+        kept.append((info, {k: np.copy(info[k]) for k in ("true_obs", "perturbed_obs", "shielded_obs", "victim_action")}))
+    env.reset(seed=1)
+    env.step(np.ones(11))
+    for info, snapshot in kept:
+        for key, value in snapshot.items():
+            np.testing.assert_array_equal(info[key], value, err_msg=key)
+    assert not np.array_equal(kept[0][1]["true_obs"], kept[1][1]["true_obs"])
+
+
 @pytest.mark.parametrize("agent,index", [("attacker", 0), ("shield", 1), ("victim", 2)])
 def test_nan_action_names_the_agent(agent, index):
     env = osrl_arena.env(task="InvertedPendulum-v5", eps=0.3)

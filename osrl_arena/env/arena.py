@@ -130,6 +130,7 @@ class ArenaEnv(AECEnv):
         self._xt = np.zeros(n)
         self._xc = np.zeros(n)  # the true observation clipped into the bounds
         self._work = (np.zeros(n), np.zeros(n, dtype=bool))  # scratch of the threat model
+        self._zero_bytes = np.zeros(n).tobytes()  # an all-zero perturbation, compared bytewise
         self._rng = np.random.default_rng()
         self._t = 0
         self._allowed = False
@@ -224,8 +225,12 @@ class ArenaEnv(AECEnv):
     def _attacker_turn(self, act: np.ndarray) -> None:
         n = self.spec.obs_dim
         act = self._shape_check("attacker", act, n)
-        check_finite("attacker", act, allow_inf=True)
-        if self._allowed:
+        # A zero perturbation (NoAttack, an attacker resting) changes nothing: x~ is the clipped truth. The
+        # bytewise compare costs a fraction of a microsecond against several for the threat model.
+        zero = act.tobytes() == self._zero_bytes
+        if not zero:
+            check_finite("attacker", act, allow_inf=True)
+        if self._allowed and not zero:
             perturb(
                 self._x, act, self.spec.eps, self.spec.low, self.spec.high, out=self._xt, bounded=self._bounded,
                 work=self._work,
@@ -261,16 +266,18 @@ class ArenaEnv(AECEnv):
         self._t += 1
         truncated = (not terminated) and self._t >= self.T
         self.schedule.record(self._attacked)
+        # The infos keep this step's buffers themselves; the next step writes into fresh ones (cheaper than
+        # copying them here).
         info = {
-            "true_obs": self._x.copy(),
-            "perturbed_obs": self._xt.copy(),
+            **task_info,
+            "true_obs": self._x,
+            "perturbed_obs": self._xt,
             "shielded_obs": self._victim_obs.copy(),
             "victim_action": act,
             "attacked": self._attacked,
             "detected": self._victim_obs.tobytes() != self._xt.tobytes(),
             "step": self._t - 1,
         }
-        info.update(task_info)
         r = float(reward)
         rewards, cumulative, infos = self.rewards, self._cumulative_rewards, self.infos
         rewards["attacker"], rewards["shield"], rewards["victim"] = -r, r, r
@@ -282,7 +289,8 @@ class ArenaEnv(AECEnv):
         self._shield_obs[n : 2 * n] = self._victim_obs
         self._shield_obs[2 * n : 2 * n + m] = act
         self._shield_obs[-1] = 0.0
-        self._x[:] = x_next
+        self._x = np.array(x_next, dtype=np.float64)
+        self._xt = np.empty_like(self._x)
         if terminated or truncated:
             for a in ROLES:
                 self.terminations[a] = bool(terminated)
