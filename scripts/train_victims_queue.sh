@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The victim training queue of the shipped policies. Each line resumes where it stopped, so running the
-# queue again continues it. Two queues, one per core: `bash scripts/train_victims_queue.sh A` and `... B`.
+# queue again continues it. One queue per core: `bash scripts/train_victims_queue.sh A`, `... B`, `... C`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 T="python scripts/train_victim.py"
@@ -15,5 +15,10 @@ A)
   ;;
 B)
   $T --task Hopper-v5 --algo ddpg --timesteps 1000000 --run runs/victims/ddpg-hopper-s0
+  ;;
+C)
+  $T --task Hopper-v5 --algo td3 --timesteps 200000 --run runs/victims/td3-hopper-s0
+  $T --task Ant-v5 --algo ddpg --timesteps 1000000 --checkpoint-every 25000 --run runs/victims/ddpg-ant-s0
+  $T --task Ant-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --timesteps 1000000 --checkpoint-every 25000 --run runs/victims/sa-ddpg-std-ant-s0
   ;;
 esac
