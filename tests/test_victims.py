@@ -445,6 +445,19 @@ def test_train_victim_script_smoke(tmp_path: Path, capsys: pytest.CaptureFixture
                  "--policies", str(tmp_path / "pol")]) == 0
     card = json.loads((tmp_path / "pol" / "td3-smoke.json").read_text())
     assert card["algo"] == "td3" and card["timesteps"] == 200 and card["net_arch"] == [16]
+    # A checkpoint kept by scripts/watch_checkpoints.py ships by its step count; a missing one lists the kept.
+    (run / "snapshots").mkdir()
+    shutil.copyfile(run / "final.zip", run / "snapshots" / "100.zip")
+    assert main(["ship-victim", "--run", str(run), "--which", "100", "--name", "td3-snap", "--episodes", "1",
+                 "--policies", str(tmp_path / "pol")]) == 0
+    card = json.loads((tmp_path / "pol" / "td3-snap.json").read_text())
+    assert card["timesteps"] == 100 and card["source"].endswith("snapshots/100.zip")
+    capsys.readouterr()
+    assert main(["ship-victim", "--run", str(run), "--which", "150", "--name", "x", "--policies", str(tmp_path / "pol")]) == 2
+    err = capsys.readouterr().err
+    assert "snapshots of this run: 100" in err and err.count("\n") == 1
+    assert main(["ship-victim", "--run", str(run), "--which", "latest", "--name", "x", "--policies", str(tmp_path / "pol")]) == 2
+    assert "best, final or a snapshot's step count" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------- shipped victims

@@ -110,7 +110,19 @@ def _from_run(args: argparse.Namespace) -> dict[str, Any]:
     if lacking:
         raise ValueError(f"{cfg_file} lacks {', '.join(lacking)}: it was not written by train-victim")
     which = args.which or ("best" if (run_dir / "best" / "model.zip").exists() else "final")
-    if which == "best":
+    if which not in ("best", "final") and not which.isdigit():
+        raise ValueError(f"--which must be best, final or a snapshot's step count (e.g. 160000), got {which!r}")
+    if which.isdigit():
+        model_zip = run_dir / "snapshots" / f"{int(which)}.zip"
+        if not model_zip.is_file():
+            kept = sorted((int(p.stem) for p in (run_dir / "snapshots").glob("*.zip") if p.stem.isdigit()))
+            raise FileNotFoundError(
+                f"expected {model_zip} (kept by scripts/watch_checkpoints.py); snapshots of this run: "
+                f"{', '.join(map(str, kept)) or 'none'}"
+            )
+        timesteps = int(which)
+        wall = _wall_at(run_dir, timesteps)
+    elif which == "best":
         model_zip = run_dir / "best" / "model.zip"
         score_file = run_dir / "best" / "score.json"
         if not model_zip.is_file() or not score_file.is_file():
@@ -214,7 +226,12 @@ def register(subparsers: Any) -> None:
     src.add_argument("--run", dest="run_dir", metavar="RUNDIR", type=Path, help="a train-victim run folder (reads config.json)")
     src.add_argument("--zip", type=Path, help="any SB3 model zip (then --task, --algo, ... are needed)")
     ship.add_argument("--name", required=True, help="victim name, e.g. ddpg-hopper-s0")
-    ship.add_argument("--which", choices=("best", "final"), help="with --run: best/model.zip (default if any) or final.zip")
+    ship.add_argument(
+        "--which",
+        metavar="{best,final,STEPS}",
+        help="with --run: best/model.zip (default if any), final.zip, or snapshots/STEPS.zip (kept by "
+        "scripts/watch_checkpoints.py)",
+    )
     ship.add_argument("--task", help="Gymnasium id (default: the run's)")
     ship.add_argument("--algo", help="ddpg, sa-ddpg, td3, sac, ppo or a2c (default: the run's)")
     ship.add_argument("--timesteps", type=int, help="training steps of the model (default: the run's)")
