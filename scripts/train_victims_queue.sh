@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The victim training queue of the shipped policies. Each line resumes where it stopped, so running the
 # queue again continues it. One queue per core: `bash scripts/train_victims_queue.sh A`, `... B`, `... C`.
+# Beside a queue, `python scripts/watch_checkpoints.py --run RUN` keeps every checkpoint of RUN and evaluates
+# it on 50 seeded episodes, so the one to ship (`ship-victim --run RUN --which STEPS`) is chosen on that.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 T="python scripts/train_victim.py"
@@ -11,10 +13,10 @@ A)
   $T --task InvertedPendulum-v5 --algo sa-ddpg --sa-eps 0.3 --sa-eps-unit std --kappa 2.0 --timesteps 40000 --learning-starts 1000 --eval-every 5000 --run runs/victims/sa-ddpg-std-invertedpendulum-s0
   $T --task Reacher-v5 --algo ddpg --timesteps 150000 --eval-every 10000 --eval-episodes 20 --run runs/victims/ddpg-reacher-s0
   $T --task Reacher-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --timesteps 150000 --eval-every 10000 --eval-episodes 20 --run runs/victims/sa-ddpg-std-reacher-s0
-  $T --task Hopper-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --timesteps 1000000 --run runs/victims/sa-ddpg-std-hopper-s0
   ;;
 B)
   $T --task Hopper-v5 --algo ddpg --timesteps 1000000 --run runs/victims/ddpg-hopper-s0
+  $T --task Hopper-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --timesteps 1000000 --run runs/victims/sa-ddpg-std-hopper-s0
   ;;
 C)
   $T --task Hopper-v5 --algo td3 --timesteps 200000 --run runs/victims/td3-hopper-s0
