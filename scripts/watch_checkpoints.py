@@ -6,7 +6,7 @@ A run's ``best/`` model is picked on a few evaluation episodes (5 by default), a
 where a policy sometimes falls. This keeps a copy of each checkpoint in ``RUN/snapshots/STEPS.zip`` and
 appends its natural return over ``--episodes`` seeded episodes (the card's protocol: seeds 0, 1, ...) to
 ``RUN/snapshots/evals.csv``, so the victim to ship can be chosen on the card's own measure:
-``osrl-arena ship-victim --zip RUN/snapshots/STEPS.zip --task ... --algo ... --timesteps STEPS``.
+``osrl-arena ship-victim --run RUN --which STEPS --name NAME``.
 Runs until the run writes ``final.zip`` (or once, with ``--once``); safe to restart.
 """
 
