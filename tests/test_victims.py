@@ -460,6 +460,42 @@ def test_train_victim_script_smoke(tmp_path: Path, capsys: pytest.CaptureFixture
     assert "best, final or a snapshot's step count" in capsys.readouterr().err
 
 
+def test_train_victim_init_from_a_shipped_victim(trained: dict[str, Trained], tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """--init-from starts SA-DDPG from a shipped DDPG's weights; a tampered or ill-fitting start is refused."""
+    from osrl_arena.cli import main
+    from osrl_arena.victims.training import _init_weights, _make_model, VictimTrainConfig
+
+    pol = tmp_path / "pol"
+    assert main(["ship-victim", "--zip", str(trained["ddpg"].zip), "--name", "ddpg-start", "--task", "Pendulum-v1",
+                 "--algo", "ddpg", "--timesteps", "300", "--seed", "0", "--wall-time-s", "1", "--command", "x",
+                 "--episodes", "1", "--policies", str(pol)]) == 0
+    start = pol / "ddpg-start.zip"
+    cfg = VictimTrainConfig(task="Pendulum-v1", algo="sa-ddpg", timesteps=200, net_arch=[32, 32], init_from=str(start))
+    model = _make_model(cfg, gym.make("Pendulum-v1"), str(tmp_path / "tb"))
+    _init_weights(model, cfg)
+    source = trained["ddpg"].model.policy.state_dict()
+    for key, value in model.policy.state_dict().items():
+        assert torch.equal(value, source[key]), key
+    with pytest.raises(ValueError, match=r"net_arch \[16\]"):
+        _init_weights(_make_model(VictimTrainConfig(task="Pendulum-v1", net_arch=[16], init_from=str(start)),
+                                  gym.make("Pendulum-v1"), str(tmp_path / "tb")),
+                      VictimTrainConfig(task="Pendulum-v1", net_arch=[16], init_from=str(start)))
+    # From the CLI: a run starts from the weights and says so; a tampered start is one line and exit 2.
+    run = tmp_path / "run"
+    argv = ["train-victim", "--task", "Pendulum-v1", "--algo", "sa-ddpg", "--timesteps", "100", "--learning-starts", "50",
+            "--eval-every", "100", "--eval-episodes", "1", "--buffer-size", "200", "--net-arch", "32", "32",
+            "--batch-size", "16", "--init-from", str(start), "--run", str(run)]
+    assert main(argv) == 0
+    assert "starting from the weights of" in capsys.readouterr().out
+    assert json.loads((run / "config.json").read_text())["init_from"] == str(start)
+    start.write_bytes(start.read_bytes() + b"x")
+    argv[-1] = str(tmp_path / "run2")
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "sha256" in err
+
+
 # ------------------------------------------------------------------------------- shipped victims
 
 

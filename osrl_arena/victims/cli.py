@@ -26,7 +26,7 @@ import shlex
 from pathlib import Path
 from typing import Any
 
-_TYPES: dict[str, type] = {"str": str, "int": int, "float": float, "float | None": float, "int | None": int}
+_TYPES: dict[str, type] = {"str": str, "int": int, "float": float, "float | None": float, "int | None": int, "str | None": str}
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:

@@ -775,26 +775,8 @@ def _victim(
     ), built
 
 
-def load_victim(
-    source: str | os.PathLike[str],
-    task: str | None = None,
-    trust: bool = False,
-    *,
-    algo: str | None = None,
-) -> SB3Victim:
-    """Load a stable-baselines3 policy as a victim without unpickling anything.
-
-    Args:
-        source: a shipped victim's name (``policies/NAME.zip`` + ``NAME.json``), or a path to an SB3 zip
-            of DDPG, SA-DDPG, TD3, SAC, PPO or A2C; a card ``STEM.json`` next to it is used if present.
-        task: the task it will play; default the card's. Shapes (and action bounds) must match it.
-        trust: accept a zip whose sha256 differs from its card's, or that has no card (the algorithm is
-            then inferred from the network's parameter names).
-        algo: for a zip without a card: the algorithm it was trained with (then ``trust`` is not needed).
-
-    Raises:
-        ArtifactError: missing, truncated, corrupt or tampered artifacts; shapes that do not fit ``task``.
-    """
+def _checked_artifact(source: str | os.PathLike[str], trust: bool, algo: str | None) -> tuple[_Artifact, dict[str, Any]]:
+    """The artifact and card of ``source``, its sha256 checked against the card unless ``trust``."""
     path, card_path = _resolve(source)
     if algo is not None and algo not in ALGOS:
         raise ArtifactError(f"algo must be one of {', '.join(ALGOS)}, got {algo!r}")
@@ -818,8 +800,48 @@ def load_victim(
                 f"{path} has sha256 {sha[:16]}..., but its card says {str(expected)[:16]}...: the file was "
                 "modified, truncated or replaced; re-ship it, or pass trust=True (--trust) if you trust it"
             )
-    art = _read_artifact(path, raw)
-    return _victim(art, card, task, algo, str(card.get("name") or path.stem))[0]
+    return _read_artifact(path, raw), card
+
+
+def load_victim(
+    source: str | os.PathLike[str],
+    task: str | None = None,
+    trust: bool = False,
+    *,
+    algo: str | None = None,
+) -> SB3Victim:
+    """Load a stable-baselines3 policy as a victim without unpickling anything.
+
+    Args:
+        source: a shipped victim's name (``policies/NAME.zip`` + ``NAME.json``), or a path to an SB3 zip
+            of DDPG, SA-DDPG, TD3, SAC, PPO or A2C; a card ``STEM.json`` next to it is used if present.
+        task: the task it will play; default the card's. Shapes (and action bounds) must match it.
+        trust: accept a zip whose sha256 differs from its card's, or that has no card (the algorithm is
+            then inferred from the network's parameter names).
+        algo: for a zip without a card: the algorithm it was trained with (then ``trust`` is not needed).
+
+    Raises:
+        ArtifactError: missing, truncated, corrupt or tampered artifacts; shapes that do not fit ``task``.
+    """
+    art, card = _checked_artifact(source, trust, algo)
+    return _victim(art, card, task, algo, str(card.get("name") or art.path.stem))[0]
+
+
+def policy_state(source: str | os.PathLike[str], task: str, trust: bool = False) -> dict[str, torch.Tensor]:
+    """The SB3 policy's state dict (``policy.pth``) of a victim, checked as :func:`load_victim` checks it.
+
+    For starting a training run from a shipped victim's weights (``train-victim --init-from NAME``): the
+    sha256 must match the card unless ``trust``, the shapes must fit ``task``, and nothing is unpickled.
+    """
+    path, card_path = _resolve(source)
+    if card_path is None and not trust:
+        raise ArtifactError(
+            f"{path} has no card ({path.with_suffix('.json').name}) to pin the weights a run starts from; "
+            "ship it first (osrl-arena ship-victim) and pass the shipped name"
+        )
+    art, card = _checked_artifact(path, trust, None)
+    _check_task(art.path, _spaces(art), task, card.get("task"))
+    return dict(art.state)
 
 
 # ------------------------------------------------------------------------------ evaluating and shipping

@@ -159,6 +159,9 @@ class VictimTrainConfig:
     sa_eps_unit: str = "raw"
     kappa: float = 1.0
     pgd_steps: int = 5
+    # Start from a shipped victim's weights (actor, critic and their targets) instead of at random, e.g.
+    # SA-DDPG fine-tuning of a DDPG victim where training SA-DDPG from scratch is out of reach.
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         get_task(self.task)
@@ -201,6 +204,21 @@ def _make_model(cfg: VictimTrainConfig, env: gym.Env, tb: str) -> Any:
         total_for_ramp=cfg.timesteps,
         **common,
     )
+
+
+def _init_weights(model: Any, cfg: VictimTrainConfig) -> None:
+    """Load ``cfg.init_from``'s policy weights (targets included) into a fresh ``model``; sha256-checked, never unpickled."""
+    from osrl_arena.victims.sb3 import policy_state
+
+    state = policy_state(str(cfg.init_from), cfg.task)
+    try:
+        model.policy.load_state_dict(state)
+    except RuntimeError as err:
+        first = str(err).splitlines()[0]
+        raise ValueError(
+            f"--init-from {cfg.init_from}: its weights do not fit a {cfg.algo} policy with net_arch "
+            f"{cfg.net_arch} ({first}); pass the algorithm family and --net-arch it was trained with"
+        ) from err
 
 
 def _load_model(cfg: VictimTrainConfig, path: Path, env: gym.Env) -> Any:
@@ -321,6 +339,9 @@ def train_victim(cfg: VictimTrainConfig, run: Path) -> Path:
         print(f"resuming {run} at {model.num_timesteps} steps", flush=True)
     else:
         model = _make_model(cfg, env, str(run / "tb"))
+        if cfg.init_from:
+            _init_weights(model, cfg)
+            print(f"{run}: starting from the weights of {cfg.init_from}", flush=True)
     remaining = cfg.timesteps - model.num_timesteps
     progress = _Progress(cfg, run, start_wall)
     if remaining > 0:
