@@ -16,15 +16,14 @@ A)
   ;;
 B)
   $T --task Hopper-v5 --algo ddpg --timesteps 1000000 --run runs/victims/ddpg-hopper-s0
-  # SA-DDPG from scratch ran at ~33 steps/s beside another job (60k steps, 5-episode return 1006, kept in
-  # runs/victims/sa-ddpg-std-hopper-s0 to resume); the shipped one fine-tunes the shipped DDPG victim instead.
-  $T --task Hopper-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --init-from ddpg-hopper --timesteps 150000 --checkpoint-every 10000 --run runs/victims/sa-ddpg-std-hopper-ft-s0
+  # From scratch: fine-tuning ddpg-hopper with --init-from collapses it (runs/logs/probe_finetune.txt).
+  $T --task Hopper-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --timesteps 1000000 --run runs/victims/sa-ddpg-std-hopper-s0
   ;;
 C)
   $T --task Hopper-v5 --algo td3 --timesteps 200000 --run runs/victims/td3-hopper-s0
   # DDPG at lr 1e-3 (runs/victims/ddpg-ant-s0, 350k steps) never walked: its actions saturate (46% at +-1,
   # mean |a| 0.83 over 5 episodes) and the ant flips within 35-758 steps. lr 3e-4 with 25k random steps first.
   $T --task Ant-v5 --algo ddpg --learning-rate 3e-4 --learning-starts 25000 --timesteps 1000000 --checkpoint-every 25000 --run runs/victims/ddpg-ant-lr3e-4-s0
-  $T --task Ant-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --learning-rate 3e-4 --init-from ddpg-ant --timesteps 150000 --checkpoint-every 10000 --run runs/victims/sa-ddpg-std-ant-ft-s0
+  $T --task Ant-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --learning-rate 3e-4 --learning-starts 25000 --timesteps 1000000 --checkpoint-every 25000 --run runs/victims/sa-ddpg-std-ant-s0
   ;;
 esac
