@@ -22,7 +22,7 @@ B)
 C)
   $T --task Hopper-v5 --algo td3 --timesteps 200000 --run runs/victims/td3-hopper-s0
   # DDPG at lr 1e-3 (runs/victims/ddpg-ant-s0, 350k steps) never walked: its actions saturate (46% at +-1,
-  # mean |a| 0.83 over 5 episodes) and the ant flips within 35-758 steps. lr 3e-4 with 25k random steps first.
+  # mean |a| 0.83 over 5 episodes) and its episodes end after 35-758 steps. lr 3e-4 with 25k random steps first.
   $T --task Ant-v5 --algo ddpg --learning-rate 3e-4 --learning-starts 25000 --timesteps 1000000 --checkpoint-every 25000 --run runs/victims/ddpg-ant-lr3e-4-s0
   $T --task Ant-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --learning-rate 3e-4 --learning-starts 25000 --timesteps 1000000 --checkpoint-every 25000 --run runs/victims/sa-ddpg-std-ant-s0
   ;;
