@@ -3,7 +3,8 @@
     python scripts/stop_at_checkpoint.py --run runs/victims/sa-ddpg-std-hopper-s0
 
 Waits until ``RUN/checkpoint/meta.json`` names a new step count, then stops the ``train_victim`` process
-training RUN (SIGINT, as Ctrl-C would) and drops the rows of ``RUN/progress.csv`` past the checkpoint, which
+training RUN (SIGTERM, then SIGKILL after ``--grace-s``; SIGINT would not do, a job started in the background
+by a non-interactive shell ignores it) and drops the rows of ``RUN/progress.csv`` past the checkpoint, which
 the resumed run writes again. ``--now`` stops at once (losing the steps since the last checkpoint).
 """
 
@@ -64,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--run", required=True, type=Path)
     parser.add_argument("--now", action="store_true", help="stop without waiting for a new checkpoint")
     parser.add_argument("--poll-s", type=float, default=2.0)
+    parser.add_argument("--grace-s", type=float, default=30.0, help="seconds between SIGTERM and SIGKILL")
     args = parser.parse_args(argv)
     pids = trainer_pids(args.run)
     if not pids:
@@ -73,8 +75,12 @@ def main(argv: list[str] | None = None) -> int:
     while not args.now and checkpoint_steps(args.run) == start:
         time.sleep(args.poll_s)
     for pid in pids:
-        os.kill(pid, signal.SIGINT)
-    while trainer_pids(args.run):
+        os.kill(pid, signal.SIGTERM)
+    deadline = time.monotonic() + args.grace_s
+    while left := trainer_pids(args.run):
+        if time.monotonic() > deadline:
+            for pid in left:
+                os.kill(pid, signal.SIGKILL)
         time.sleep(0.5)
     steps = checkpoint_steps(args.run)
     dropped = trim_progress(args.run, steps) if steps is not None else 0

@@ -18,8 +18,9 @@ def _script() -> dict:
 
 
 def _fake_trainer(run: Path) -> subprocess.Popen:
-    # A process whose command line looks like `train_victim.py --run RUN` (and which Ctrl-C ends).
-    code = "import time\nwhile True: time.sleep(0.1)"
+    # A process whose command line looks like `train_victim.py --run RUN`; it ignores SIGINT, as a job started
+    # in the background by a non-interactive shell does.
+    code = "import signal, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\nwhile True: time.sleep(0.1)"
     return subprocess.Popen([sys.executable, "-c", code, "train_victim.py", "--run", str(run)])
 
 
@@ -42,7 +43,7 @@ def test_stops_the_trainer_after_the_next_checkpoint_and_trims(tmp_path: Path) -
         writer.start()
         assert script["main"](["--run", str(run), "--poll-s", "0.1"]) == 0
         writer.join()
-        assert proc.wait(timeout=10) != 0  # ended by the interrupt
+        assert proc.wait(timeout=10) != 0  # ended by the signal
         assert bystander.poll() is None  # another run's trainer is left alone
         rows = (run / "progress.csv").read_text().splitlines()
         assert [r.split(",")[0] for r in rows] == ["10000", "20000", "30000"]
