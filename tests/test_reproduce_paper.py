@@ -136,6 +136,25 @@ def test_ours_table_cells(store: Path) -> None:
     assert (t.xs("mean", axis=1, level="stat").fillna(0) > -1e5).all().all()  # no decoy row got in
 
 
+def test_td3_victims_stand_in_only_where_a_task_has_no_ddpg(store: Path) -> None:
+    """Ant's td3-*/sa-td3-* fill its DDPG/SA-DDPG/OSRL columns; InvertedPendulum's td3 decoy stays out."""
+    s = Store(store)
+    ant = [("td3-ant", "none", "passthrough", 0.0, [900.0]), ("sa-td3-std-ant", "none", "passthrough", 0.0, [800.0]),
+           ("td3-ant", "fgsm-critic", "osrl-paper", 0.25, [700.0, 500.0]),
+           ("sa-td3-std-ant", "fgsm-critic", "osrl-paper", 0.25, [-1e6])]  # an SA victim is never OSRL
+    for i, (v, a, sh, rate, rets) in enumerate(ant):
+        rows = [_row(v, a, sh, 0.2, rate, k, r, task="Ant-v5") for k, r in enumerate(rets)]
+        s.write_cell(rows, "paper", f"ant{i}", 0.0, "local")
+    s.close()
+    df = load_episodes(store)
+    t = ours_table(df[df["tournament"] == "paper"])
+    clean = t.loc[("Ant-v5", 0.2, 0.0)]
+    assert clean[("DDPG", "mean")] == 900.0 and clean[("SA-DDPG", "mean")] == 800.0
+    assert t.loc[("Ant-v5", 0.2, 0.25), ("OSRL", "mean")] == 600.0
+    assert t.loc[("Ant-v5", 0.2, 0.25), ("OSRL", "n")] == 2
+    assert t.loc[(TASK, 0.3, 0.25), ("DDPG", "mean")] == 20.0  # td3-invertedpendulum's -1e6 not pooled in
+
+
 def test_ours_table_attacker_is_a_parameter(store: Path) -> None:
     df = load_episodes(store)
     t = ours_table(df[df["tournament"] == "paper"], attacker="uniform")

@@ -316,7 +316,7 @@ def test_zip_without_card_needs_trust_or_algo(trained: dict[str, Trained]) -> No
         assert victim.algo == algo and victim.card == {} and victim.task is None
         obs = np.random.default_rng(1).uniform(-1, 1, size=(4, victim.obs_dim))
         np.testing.assert_allclose(victim.act(obs), tr.model.predict(obs, deterministic=True)[0], atol=1e-6)
-    with pytest.raises(ArtifactError, match="holds a ddpg/sa-ddpg/td3 network"):
+    with pytest.raises(ArtifactError, match="holds a ddpg/sa-ddpg/td3/sa-td3 network"):
         load_victim(t.zip, algo="sac")
 
 
@@ -494,6 +494,44 @@ def test_train_victim_init_from_a_shipped_victim(trained: dict[str, Trained], tm
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "sha256" in err
+
+
+
+@pytest.mark.parametrize("algo", ("sa-ddpg", "sa-td3"))
+def test_state_adversarial_regulariser(algo: str, tmp_path: Path) -> None:
+    """SA-DDPG/SA-TD3 with kappa 0 is exactly SB3's DDPG/TD3; kappa > 0 changes only the actor's update."""
+    from stable_baselines3 import DDPG, TD3
+
+    from osrl_arena.victims.training import VictimTrainConfig, _make_model
+
+    torch.set_num_threads(1)
+    base = dict(task="Pendulum-v1", timesteps=400, net_arch=[16, 16], batch_size=16, learning_starts=100,
+                buffer_size=400)
+
+    def learned(cfg: VictimTrainConfig) -> Any:
+        model = _make_model(cfg, gym.make("Pendulum-v1"), str(tmp_path / "tb"))
+        model.learn(cfg.timesteps)
+        return model
+
+    plain = learned(VictimTrainConfig(algo=algo.removeprefix("sa-"), **base))
+    zero = learned(VictimTrainConfig(algo=algo, sa_eps=0.2, kappa=0.0, **base))
+    reg = learned(VictimTrainConfig(algo=algo, sa_eps=0.2, kappa=5.0, **base))
+    assert isinstance(plain, {"sa-ddpg": DDPG, "sa-td3": TD3}[algo]) and isinstance(reg, type(plain))
+    p0, pz, pr = (m.policy.state_dict() for m in (plain, zero, reg))
+    for key in p0:
+        assert torch.equal(p0[key], pz[key]), key
+    assert not all(torch.equal(p0[k], pr[k]) for k in p0 if k.startswith("actor."))
+    # The wrappers are gone after training: sample and step are the class's own again.
+    assert "sample" not in reg.replay_buffer.__dict__ and "step" not in reg.actor.optimizer.__dict__
+    # PGD's deviation is at least its uniform start's, and the perturbation stays inside eps.
+    obs = torch.as_tensor(reg.replay_buffer.observations[:64, 0], dtype=torch.float32)
+    assert reg.current_eps() == pytest.approx(0.2 * min(1.0, 400 / (0.5 * 400)))
+    torch.manual_seed(0)
+    pgd = reg.smoothness_loss(obs).item()
+    reg.pgd_steps = 0
+    torch.manual_seed(0)
+    start = reg.smoothness_loss(obs).item()
+    assert pgd >= start > 0
 
 
 # ------------------------------------------------------------------------------- shipped victims

@@ -7,6 +7,10 @@ attack rates 0/25/50/75/100%:
 - ``SA-DDPG``: the SA-MDP-regularised victim of Zhang et al. (2020) (ours: ``sa-ddpg-*`` + ``passthrough``);
 - ``OSRL``: the DDPG victim behind the OSRL shield (ours: ``ddpg-*`` + a shield named ``osrl-paper*``).
 
+Where a task has no DDPG victim, its TD3-family victims stand in: ``td3-*`` for DDPG (and OSRL) and
+``sa-td3-*`` for SA-DDPG (Ant-v5 here, where no DDPG run on this project's compute learned to walk). A
+stand-in fills a column only for a task with no rows of the victim it stands in for.
+
 :data:`PAPER` is the table transcribed as printed (the paper's "Pendulum" is InvertedPendulum-v5 here, see
 :mod:`osrl_arena.env.tasks`; its "Rancher" is an OCR typo of Reacher). :func:`ours_table` maps episode rows
 of a results store onto the same grid; :func:`markdown_table` renders both side by side, "ours (paper)".
@@ -98,16 +102,25 @@ def paper_table() -> pd.DataFrame:
     return s.unstack("defender")[list(DEFENDERS)]
 
 
+# Victim-name prefixes of each Table 1 family, the paper's own first, then its TD3 stand-in.
+_VANILLA = ("ddpg-", "td3-")
+_ROBUST = ("sa-ddpg-", "sa-td3-")
+
+
 def defender_of(victim: str, shield: str) -> str | None:
-    """Which Table 1 column a (victim, shield) pair fills, or None."""
-    if victim.startswith("sa-ddpg-"):
+    """Which Table 1 column a (victim, shield) pair fills, or None (TD3 victims stand in for DDPG ones)."""
+    if victim.startswith(_ROBUST):
         return "SA-DDPG" if shield == NO_SHIELD else None
-    if victim.startswith("ddpg-"):
+    if victim.startswith(_VANILLA):
         if shield == NO_SHIELD:
             return "DDPG"
         if shield.startswith("osrl-paper"):
             return "OSRL"
     return None
+
+
+def _is_stand_in(victim: str) -> bool:
+    return victim.startswith(("td3-", "sa-td3-"))
 
 
 def _select(df: pd.DataFrame, attacker: str, schedule: str | None) -> pd.DataFrame:
@@ -116,6 +129,11 @@ def _select(df: pd.DataFrame, attacker: str, schedule: str | None) -> pd.DataFra
     df["eps"] = df["eps"].astype(float).round(_DECIMALS)
     df["attack_rate"] = df["attack_rate"].astype(float).round(_DECIMALS)
     df["defender"] = [defender_of(str(v), str(s)) for v, s in zip(df["victim"], df["shield"])]
+    # A TD3 stand-in only fills a (task, column) that has no rows of the paper's own algorithm.
+    stand_in = df["victim"].astype(str).map(_is_stand_in)
+    has_own = df[~stand_in & df["defender"].notna()].groupby(["task", "defender"]).size()
+    covered = [(t, d) in has_own.index for t, d in zip(df["task"], df["defender"])]
+    df.loc[stand_in & pd.Series(covered, index=df.index), "defender"] = None
     # A clean cell is stored once per (task, victim, shield, eps) as attacker "none", rate 0 (see
     # tournament.config); an attacked cell at rate 0 cannot exist, so rate 0 is only ever the clean rows.
     clean = (df["attacker"] == NO_ATTACKER) & (df["attack_rate"] == 0.0)

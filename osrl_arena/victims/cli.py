@@ -213,7 +213,7 @@ def register(subparsers: Any) -> None:
     """Add ``train-victim``, ``ship-victim`` and ``evaluate-victim`` to the ``osrl-arena`` command."""
     train = subparsers.add_parser(
         "train-victim", help="train (or resume) a victim with stable-baselines3",
-        description="Train a victim (DDPG, SA-DDPG, TD3 or SAC); re-run the same command to resume.",
+        description="Train a victim (DDPG, SA-DDPG, TD3, SA-TD3 or SAC); re-run the same command to resume.",
     )
     add_train_arguments(train)
     train.set_defaults(run=run_train)
@@ -233,7 +233,7 @@ def register(subparsers: Any) -> None:
         "scripts/watch_checkpoints.py)",
     )
     ship.add_argument("--task", help="Gymnasium id (default: the run's)")
-    ship.add_argument("--algo", help="ddpg, sa-ddpg, td3, sac, ppo or a2c (default: the run's)")
+    ship.add_argument("--algo", help="ddpg, sa-ddpg, td3, sa-td3, sac, ppo or a2c (default: the run's)")
     ship.add_argument("--timesteps", type=int, help="training steps of the model (default: the run's)")
     ship.add_argument("--seed", type=int, help="training seed (default: the run's)")
     ship.add_argument("--wall-time-s", type=float, help="training wall time in seconds (default: the run's)")

@@ -17,7 +17,7 @@ action units, the same action SB3's ``model.predict(obs, deterministic=True)`` r
 algo                       actor
 =========================  ==========================================================================
 ``ddpg``, ``sa-ddpg``,     ``low + (tanh-MLP(x) + 1) / 2 * (high - low)``
-``td3``
+``td3``, ``sa-td3``
 ``sac``                    ``low + (tanh(mu(latent_pi(x))) + 1) / 2 * (high - low)``
 ``ppo``, ``a2c``           ``clamp(action_net(policy_net(x)), low, high)`` (``tanh`` + rescale when the
                            policy was built with ``squash_output=True``)
@@ -33,7 +33,7 @@ field                       meaning
 ==========================  ===============================================================================
 ``name``                    the victim's name (the file stem)
 ``task``                    the Gymnasium id it was trained on
-``algo``                    ``ddpg``, ``sa-ddpg``, ``td3``, ``sac``, ``ppo`` or ``a2c``
+``algo``                    ``ddpg``, ``sa-ddpg``, ``td3``, ``sa-td3``, ``sac``, ``ppo`` or ``a2c``
 ``activation``              hidden activation (``relu``, ``tanh``, ...)
 ``net_arch``                hidden sizes: a list, or ``{"pi": [...], "qf": [...]}`` / ``{"pi", "vf"}``
 ``n_critics``               number of Q heads (off-policy algorithms)
@@ -86,13 +86,14 @@ def _versions() -> dict[str, str]:
     return package_versions(VICTIM_CARD_PACKAGES)
 
 
-ALGOS = ("ddpg", "sa-ddpg", "td3", "sac", "ppo", "a2c")
-"""Algorithm names a card may carry (``sa-ddpg`` is DDPG with SA-DDPG's regulariser: same network)."""
+ALGOS = ("ddpg", "sa-ddpg", "td3", "sa-td3", "sac", "ppo", "a2c")
+"""Algorithm names a card may carry (``sa-ddpg``/``sa-td3``: DDPG/TD3 with SA-DDPG's regulariser, same network)."""
 
 _FAMILY: dict[str, str] = {
     "ddpg": "td3",
     "sa-ddpg": "td3",
     "td3": "td3",
+    "sa-td3": "td3",
     "sac": "sac",
     "ppo": "onpolicy",
     "a2c": "onpolicy",
@@ -920,7 +921,7 @@ def _slim_zip(art: _Artifact) -> bytes:
     return out.getvalue()
 
 
-_SB3_CLASSES = {"ddpg": "DDPG", "sa-ddpg": "DDPG", "td3": "TD3", "sac": "SAC", "ppo": "PPO", "a2c": "A2C"}
+_SB3_CLASSES = {"ddpg": "DDPG", "sa-ddpg": "DDPG", "td3": "TD3", "sa-td3": "TD3", "sac": "SAC", "ppo": "PPO", "a2c": "A2C"}
 
 
 def _verify_with_sb3(zip_path: Path, victim: SB3Victim, task: str, card: Mapping[str, Any], seed: int) -> None:

@@ -33,13 +33,16 @@ from stable_baselines3.common.noise import NormalActionNoise
 
 from osrl_arena.env.tasks import get_task
 
-ALGORITHMS = ("ddpg", "sa-ddpg", "td3", "sac")
+ALGORITHMS = ("ddpg", "sa-ddpg", "td3", "sa-td3", "sac")
+STATE_ADVERSARIAL = ("sa-ddpg", "sa-td3")
+"""The algorithms trained with SA-DDPG's smoothness regulariser (on DDPG's or TD3's actor update)."""
 
 
-class SADDPG(DDPG):
-    """DDPG with the state-adversarial smoothness regulariser of SA-DDPG (Zhang et al. 2020, eq. 7).
+class _StateAdversarial:
+    """The state-adversarial smoothness regulariser of SA-DDPG (Zhang et al. 2020, eq. 7), for SB3's TD3 family.
 
-    The actor loss gains ``kappa * max_{||delta||_inf <= eps} ||pi(s + delta) - pi(s)||^2``, the inner max
+    Mixed into SB3's ``DDPG`` (SA-DDPG) or ``TD3`` (SA-TD3, the same regulariser on TD3's delayed actor
+    update). The actor loss gains ``kappa * max_{||delta||_inf <= eps} ||pi(s + delta) - pi(s)||^2``, the inner max
     solved by ``pgd_steps`` steps of projected signed-gradient ascent from a uniform random start. eps ramps
     linearly from 0 to ``sa_eps`` over the first ``ramp_fraction`` of training, as SA-DDPG does.
 
@@ -136,6 +139,14 @@ class SADDPG(DDPG):
         self.logger.record("train/sa_eps", self.current_eps())
 
 
+class SADDPG(_StateAdversarial, DDPG):
+    """DDPG with SA-DDPG's smoothness regulariser (see ``_StateAdversarial``)."""
+
+
+class SATD3(_StateAdversarial, TD3):
+    """TD3 with SA-DDPG's smoothness regulariser, applied at each of TD3's (delayed) actor updates."""
+
+
 @dataclass
 class VictimTrainConfig:
     """What a victim training run needs; saved next to the run as ``config.json``."""
@@ -170,7 +181,7 @@ class VictimTrainConfig:
             raise ValueError(f"algo must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}")
         if self.timesteps <= 0:
             raise ValueError(f"timesteps must be > 0, got {self.timesteps}")
-        if self.algo == "sa-ddpg" and self.sa_eps is None:
+        if self.algo in STATE_ADVERSARIAL and self.sa_eps is None:
             self.sa_eps = get_task(self.task).small_eps
 
 
@@ -196,7 +207,7 @@ def _make_model(cfg: VictimTrainConfig, env: gym.Env, tb: str) -> Any:
         return TD3(action_noise=noise, **common)
     if cfg.algo == "sac":
         return SAC(**common)
-    return SADDPG(
+    return {"sa-ddpg": SADDPG, "sa-td3": SATD3}[cfg.algo](
         action_noise=noise,
         sa_eps=float(cfg.sa_eps),  # type: ignore[arg-type]
         sa_eps_unit=cfg.sa_eps_unit,
@@ -225,7 +236,7 @@ def _init_weights(model: Any, cfg: VictimTrainConfig) -> None:
 def _load_model(cfg: VictimTrainConfig, path: Path, env: gym.Env) -> Any:
     # Our own checkpoint, written by this function's caller: SB3's pickle-based load is acceptable here
     # (untrusted artifacts go through osrl_arena.victims.load_victim, which never unpickles).
-    cls = {"ddpg": DDPG, "td3": TD3, "sac": SAC, "sa-ddpg": SADDPG}[cfg.algo]
+    cls = {"ddpg": DDPG, "td3": TD3, "sac": SAC, "sa-ddpg": SADDPG, "sa-td3": SATD3}[cfg.algo]
     return cls.load(path, env=env, device="cpu")
 
 
@@ -335,7 +346,7 @@ def train_victim(cfg: VictimTrainConfig, run: Path) -> Path:
         else:
             print(f"resuming {run} without its replay buffer: refilling it first", file=sys.stderr)
             model.learning_starts = model.num_timesteps + cfg.learning_starts
-        if cfg.algo == "sa-ddpg":
+        if cfg.algo in STATE_ADVERSARIAL:
             model.total_for_ramp = cfg.timesteps
         print(f"resuming {run} at {model.num_timesteps} steps", flush=True)
     else:
