@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The victim training queue of the shipped policies. Each line resumes where it stopped, so running the
-# queue again continues it. One queue per core: `bash scripts/train_victims_queue.sh A`, `... B`, `... C`.
+# queue again continues it. One queue per core: `bash scripts/train_victims_queue.sh A`, `... B`, `... C` (and D, E).
 # Beside a queue, `python scripts/watch_checkpoints.py --run RUN` keeps every checkpoint of RUN and evaluates
 # it on 50 seeded episodes, so the one to ship (`ship-victim --run RUN --which STEPS`) is chosen on that.
 set -euo pipefail
@@ -25,5 +25,12 @@ C)
   # mean |a| 0.83 over 5 episodes) and its episodes end after 35-758 steps. lr 3e-4 with 25k random steps first.
   $T --task Ant-v5 --algo ddpg --learning-rate 3e-4 --learning-starts 25000 --timesteps 1000000 --checkpoint-every 25000 --run runs/victims/ddpg-ant-lr3e-4-s0
   $T --task Ant-v5 --algo sa-ddpg --sa-eps-unit std --sa-eps 0.3 --learning-rate 3e-4 --learning-starts 25000 --timesteps 1000000 --checkpoint-every 25000 --run runs/victims/sa-ddpg-std-ant-s0
+  ;;
+D)
+  # Ant's TD3 stand-ins (DDPG above had not walked by 625k steps): one line per core, D then E.
+  $T --task Ant-v5 --algo td3 --learning-starts 25000 --timesteps 1000000 --checkpoint-every 25000 --run runs/victims/td3-ant-s0
+  ;;
+E)
+  $T --task Ant-v5 --algo sa-td3 --sa-eps-unit std --sa-eps 0.3 --learning-starts 25000 --timesteps 600000 --checkpoint-every 25000 --run runs/victims/sa-td3-std-ant-s0
   ;;
 esac
