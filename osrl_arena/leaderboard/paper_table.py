@@ -102,9 +102,10 @@ def paper_table() -> pd.DataFrame:
     return s.unstack("defender")[list(DEFENDERS)]
 
 
-# Victim-name prefixes of each Table 1 family, the paper's own first, then its TD3 stand-in.
+# Victim-name prefixes of each Table 1 family: the paper's own, then its TD3 stand-in.
 _VANILLA = ("ddpg-", "td3-")
 _ROBUST = ("sa-ddpg-", "sa-td3-")
+_STAND_INS = (_VANILLA[1], _ROBUST[1])
 
 
 def defender_of(victim: str, shield: str) -> str | None:
@@ -119,10 +120,6 @@ def defender_of(victim: str, shield: str) -> str | None:
     return None
 
 
-def _is_stand_in(victim: str) -> bool:
-    return victim.startswith(("td3-", "sa-td3-"))
-
-
 def _select(df: pd.DataFrame, attacker: str, schedule: str | None) -> pd.DataFrame:
     """The rows that enter Table 1, with a ``defender`` column and rounded eps / attack_rate."""
     df = df.copy()
@@ -130,7 +127,7 @@ def _select(df: pd.DataFrame, attacker: str, schedule: str | None) -> pd.DataFra
     df["attack_rate"] = df["attack_rate"].astype(float).round(_DECIMALS)
     df["defender"] = [defender_of(str(v), str(s)) for v, s in zip(df["victim"], df["shield"])]
     # A TD3 stand-in only fills a (task, column) that has no rows of the paper's own algorithm.
-    stand_in = df["victim"].astype(str).map(_is_stand_in)
+    stand_in = df["victim"].astype(str).str.startswith(_STAND_INS)
     has_own = df[~stand_in & df["defender"].notna()].groupby(["task", "defender"]).size()
     covered = [(t, d) in has_own.index for t, d in zip(df["task"], df["defender"])]
     df.loc[stand_in & pd.Series(covered, index=df.index), "defender"] = None
