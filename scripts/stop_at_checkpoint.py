@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import os
 import signal
 import sys
 import time
 from pathlib import Path
+
+from osrl_arena.victims.training import checkpoint_steps
 
 
 def trainer_pids(run: Path) -> list[int]:
@@ -35,14 +36,6 @@ def trainer_pids(run: Path) -> list[int]:
         if trains and any(Path(w) == run for w in words):
             pids.append(int(entry.name))
     return pids
-
-
-def checkpoint_steps(run: Path) -> int | None:
-    meta = run / "checkpoint" / "meta.json"
-    try:
-        return int(json.loads(meta.read_text())["timesteps"])
-    except (OSError, ValueError, KeyError):
-        return None
 
 
 def trim_progress(run: Path, steps: int) -> int:

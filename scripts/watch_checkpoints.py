@@ -22,21 +22,22 @@ from pathlib import Path
 
 from osrl_arena.errors import ArenaError
 from osrl_arena.victims import evaluate_victim
+from osrl_arena.victims.training import checkpoint_steps
 
 
 def snapshot(run: Path, keep: Path) -> int | None:
     """Copy the run's current checkpoint to ``keep/STEPS.zip``; its step count, or None if none is new."""
-    meta_file, model = run / "checkpoint" / "meta.json", run / "checkpoint" / "model.zip"
-    if not meta_file.exists() or not model.exists():
+    model = run / "checkpoint" / "model.zip"
+    steps = checkpoint_steps(run)
+    if steps is None or not model.exists():
         return None
-    steps = int(json.loads(meta_file.read_text())["timesteps"])
     target = keep / f"{steps}.zip"
     if target.exists():
         return None
     tmp = target.with_suffix(".part")
     shutil.copyfile(model, tmp)
     # The checkpoint is written model first, meta last: if meta moved on while we copied, try again later.
-    if int(json.loads(meta_file.read_text())["timesteps"]) != steps:
+    if checkpoint_steps(run) != steps:
         tmp.unlink()
         return None
     tmp.rename(target)

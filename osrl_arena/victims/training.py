@@ -314,6 +314,14 @@ class _Progress(BaseCallback):
         os.replace(ck / "meta.tmp.json", ck / "meta.json")
 
 
+def checkpoint_steps(run: Path) -> int | None:
+    """The step count of ``run``'s last complete checkpoint (``RUN/checkpoint/meta.json``), or None if none."""
+    try:
+        return int(json.loads((run / "checkpoint" / "meta.json").read_text())["timesteps"])
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def train_victim(cfg: VictimTrainConfig, run: Path) -> Path:
     """Train (or resume) a victim in folder ``run``; return the path of the final model."""
     th.set_num_threads(cfg.torch_threads)
