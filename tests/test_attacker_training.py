@@ -8,6 +8,7 @@ ships; the shipped attacker loads through ``make_attacker('learned:...')`` and p
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -175,4 +176,8 @@ def test_every_shipped_attacker(card_path: Path) -> None:
     kw = {"max_episode_steps": card["max_episode_steps"]} if card.get("max_episode_steps") else {}
     arena = ArenaEnv(task=card["task"], eps=card["eps"], attack_rate=card["attack_rate"], schedule=card["schedule"], **kw)
     rec = play_episode(attacker, make_shield(card["shield"], card["victim"]), victim, seed=0, env=arena)
-    assert rec.return_ == ev["learned"]["returns"][0]
+    # The card's return was recorded on another machine: another BLAS/CPU changes its last bits
+    # (45.59162223872508 vs ...09 on a fresh machine), so within rel 1e-6, not ==. A different policy,
+    # victim, shield or seed moves it by far more.
+    carded = ev["learned"]["returns"][0]
+    assert math.isclose(rec.return_, carded, rel_tol=1e-6), (rec.return_, carded)

@@ -426,6 +426,40 @@ def test_cli_ship_from_run_then_evaluate(trained: dict[str, Trained], tmp_path: 
     assert "--task, --algo" in capsys.readouterr().err
 
 
+def test_cli_evaluate_names_version_differences_and_matches_within_a_tolerance(
+        policies: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``evaluate-victim`` says which installed packages differ from the card's ``versions`` (card vs
+    installed), and matches the card's natural return within rel 1e-6, reported as such: a card measured
+    on another machine (another BLAS) differs in its last bits, a different figure does not match."""
+    from osrl_arena.artifacts import package_versions
+    from osrl_arena.cli import main
+
+    argv = ["evaluate-victim", "ddpg-test", "--episodes", "2"]
+    card_path = policies / "ddpg-test.json"
+    card = json.loads(card_path.read_text())
+    nat = card["natural_return"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "versions: as on the card" in out and "DIFFER" not in out
+    assert "matches the card (within rel 1e-06" in out
+    # Another mujoco on the card, and its figure off in the 9th digit: said plainly, and still a match.
+    other = {**card["versions"], "mujoco": "0.0.1"}
+    card_path.write_text(json.dumps({**card, "versions": other, "natural_return": {**nat, "mean": nat["mean"] * (1 + 1e-9)}}))
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    installed = package_versions(["mujoco"])["mujoco"]
+    assert "installed packages DIFFER from the card's" in out and f"mujoco 0.0.1 (card) vs {installed} (installed)" in out
+    assert "torch" not in out.split("versions:")[1].splitlines()[0]  # only the packages that differ are named
+    assert "matches the card (within rel 1e-06" in out
+    # Off by 1e-4 relative: a different figure, beyond the tolerance; the version difference is recalled.
+    card_path.write_text(json.dumps({**card, "versions": other, "natural_return": {**nat, "mean": nat["mean"] * (1 + 1e-4)}}))
+    assert main(argv) == 1
+    out = capsys.readouterr().out
+    assert "DIFFERS from the card by" in out and "beyond rel 1e-06" in out and "versions differ too" in out
+    returns = np.asarray(nat["returns"])
+    assert card_matches(card, returns * (1 + 1e-9)) is True and card_matches(card, returns * (1 + 1e-4)) is False
+
+
 def test_train_victim_script_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """scripts/train_victim.py (a wrapper of ``osrl-arena train-victim``) with a tiny budget, then shipped."""
     import runpy

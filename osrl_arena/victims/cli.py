@@ -188,23 +188,46 @@ def run_ship(args: argparse.Namespace) -> int:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    """``evaluate-victim``: natural returns, compared with the card's."""
+    """``evaluate-victim``: natural returns, compared with the card's (within a stated tolerance), and the
+    installed package versions compared with the card's ``versions``."""
+    from osrl_arena.artifacts import package_versions
     from osrl_arena.victims.sb3 import card_matches, load_victim, natural_returns
 
+    rel_tol = 1e-6  # another BLAS/CPU moves the last bits of a return; a different model moves far more
     victim = load_victim(args.name, task=args.task, trust=args.trust, algo=args.algo)
     if victim.task is None:
         raise ValueError(f"{victim.path} has no card naming its task; pass --task")
+    carded = victim.card.get("versions")
+    if isinstance(carded, dict) and carded:
+        installed = package_versions([k for k in carded if k != "python"])
+        differ = [f"{k} {carded[k]} (card) vs {installed.get(k)} (installed)" for k in carded
+                  if str(carded[k]) != installed.get(k)]
+        if differ:
+            print(f"versions: the installed packages DIFFER from the card's, so its figures may not reproduce: "
+                  f"{'; '.join(differ)}")
+        else:
+            print(f"versions: as on the card ({', '.join(f'{k} {v}' for k, v in carded.items())})")
+    else:
+        differ = []
+        print("versions: the card records none")
     returns = natural_returns(victim, victim.task, args.episodes, args.seed)
     print(
         f"{victim.name} ({victim.algo}, {victim.task}): natural return {returns.mean():.2f} ± {returns.std():.2f} "
         f"over {args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1})"
     )
-    match = card_matches(victim.card, returns, args.seed) if victim.task == victim.card.get("task") else None
+    match = (card_matches(victim.card, returns, args.seed, rel_tol=rel_tol)
+             if victim.task == victim.card.get("task") else None)
     if match is None:
         print("card: no natural return for these episodes and seeds to compare with")
         return 0
     nat = victim.card["natural_return"]
-    verdict = "matches the card" if match else f"DIFFERS from the card by {returns.mean() - nat['mean']:+.4g}"
+    diff = returns.mean() - nat["mean"]
+    if match:
+        verdict = f"matches the card (within rel {rel_tol:g}; off by {diff:+.3g})"
+    else:
+        verdict = f"DIFFERS from the card by {diff:+.4g} (beyond rel {rel_tol:g})"
+        if differ:
+            verdict += "; the package versions differ too (above)"
     print(f"card: {nat['mean']:.2f} ± {nat['std']:.2f}: {verdict}")
     return 0 if match else 1
 
