@@ -28,7 +28,8 @@ def _register() -> None:
     import pettingzoo
 
     for task in TASKS:
-        name = task.rsplit("-v", 1)[0]
+        namespace, _, plain = task.rpartition("/")
+        name = plain.rsplit("-v", 1)[0] + (f"-{namespace}" if namespace else "")  # sa_ddpg/Ant-v5: Ant-sa_ddpg
         env_id = f"osrl_arena/{name}-arena-v0"
         if env_id not in pettingzoo.aec_registry:
             pettingzoo.register("aec", env_id, entry_point="osrl_arena.env.arena:env", kwargs={"task": task})

@@ -580,7 +580,7 @@ def test_every_shipped_victim(card_path: Path) -> None:
     import hashlib
 
     card = json.loads(card_path.read_text())
-    zip_path = card_path.with_suffix(".zip")
+    zip_path = card_path.with_suffix(".model" if card.get("artifact") == "deeprl" else ".zip")
     assert hashlib.sha256(zip_path.read_bytes()).hexdigest() == card["sha256"]
     victim = load_victim(zip_path)  # untrusted: the card's sha256, task and shapes are all checked
     assert victim.name == card["name"] == card_path.stem and victim.task == card["task"]

@@ -21,12 +21,21 @@ class TaskSpec:
         paper_eps: eps levels of the OSRL paper's Table 1 (small, middle, large), raw units.
         sa_ddpg_eps: SA-DDPG's standard eps for this task, or None.
         max_episode_steps: the task's time limit T.
+        physics: the Gymnasium task whose physics it steps, for a layout variant (:mod:`osrl_arena.env.layouts`);
+            else the task itself.
+        layout: one line on the observation layout of a variant ("" for the task's own).
     """
 
     task: str
     paper_eps: tuple[float, ...]
     sa_ddpg_eps: float | None
     max_episode_steps: int
+    physics: str = ""
+    layout: str = ""
+
+    @property
+    def base_task(self) -> str:
+        return self.physics or self.task
 
     @property
     def small_eps(self) -> float:
@@ -53,8 +62,35 @@ TASKS: dict[str, TaskSpec] = {
         TaskSpec("HalfCheetah-v5", (0.15, 1.0, 2.5), 0.15, 1000),
         # The paper's table says "Pendulum"; its text describes InvertedPendulum. Both are supported.
         TaskSpec("Pendulum-v1", (0.1, 0.5, 1.0), None, 200),
+        # SA_DDPG's (v2) observation layouts on the v5 physics, for its released agents (osrl_arena.env.layouts).
+        TaskSpec(
+            "sa_ddpg/Ant-v5", (0.2, 1.0, 2.5), 0.2, 1000, physics="Ant-v5",
+            layout="Ant-v2's 111 features: Ant-v5 without contact forces (27), then 84 zeros",
+        ),
+        TaskSpec(
+            "sa_ddpg/Reacher-v5", (1.5, 2.5, 7.5), 1.5, 50, physics="Reacher-v5",
+            layout="Reacher-v2's 11 features: Reacher-v5's 10, then one 0",
+        ),
     )
 }
+
+#: Entry points of the layout variants (imported by Gymnasium only when one is made).
+_LAYOUT_ENTRY_POINTS = {
+    "sa_ddpg/Ant-v5": "osrl_arena.env.layouts:AntV2LayoutEnv",
+    "sa_ddpg/Reacher-v5": "osrl_arena.env.layouts:ReacherV2LayoutEnv",
+}
+
+
+def register_layouts() -> None:
+    """Register the layout variants with Gymnasium, so ``gymnasium.make("sa_ddpg/Ant-v5")`` works (idempotent)."""
+    import gymnasium as gym
+
+    for env_id, entry_point in _LAYOUT_ENTRY_POINTS.items():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=entry_point, max_episode_steps=TASKS[env_id].max_episode_steps)
+
+
+register_layouts()
 
 
 def get_task(task: str) -> TaskSpec:

@@ -150,9 +150,11 @@ def _resolve(source: str | os.PathLike[str]) -> tuple[Path, Path | None]:
     """``(zip path, card path or None)`` of a shipped name or a path to a zip (or to its card)."""
     text = os.fspath(source)
     path = Path(text)
-    looks_like_path = path.suffix in (".zip", ".json") or os.sep in text or path.exists()
+    looks_like_path = path.suffix in (".zip", ".json", ".model") or os.sep in text or path.exists()
     if not looks_like_path:
         zip_path = policies_dir() / f"{text}.zip"
+        if not zip_path.exists() and (policies_dir() / f"{text}.model").exists():
+            zip_path = policies_dir() / f"{text}.model"  # an imported DeepRL agent (osrl_arena.victims.deeprl)
         if not zip_path.exists():
             import difflib
 
@@ -166,9 +168,11 @@ def _resolve(source: str | os.PathLike[str]) -> tuple[Path, Path | None]:
             )
         path = zip_path
     if path.suffix == ".json":
-        path = path.with_suffix(".zip")
+        model = path.with_suffix(".model")
+        path = model if model.is_file() and not path.with_suffix(".zip").is_file() else path.with_suffix(".zip")
     if not path.is_file():
-        raise ArtifactError(f"expected an SB3 model zip at {path}, but there is no such file")
+        kind = "a DeepRL state dict" if path.suffix == ".model" else "an SB3 model zip"
+        raise ArtifactError(f"expected {kind} at {path}, but there is no such file")
     card = path.with_suffix(".json")
     return path, (card if card.is_file() else None)
 
@@ -723,10 +727,19 @@ class SB3Victim(BaseAgent):
     def setup(self, spec: ArenaSpec) -> None:
         """Check the arena's task fits the policy, then store the spec."""
         if (spec.obs_dim, spec.act_dim) != (self.obs_dim, self.act_dim) or (self.task and spec.task != self.task):
+            from osrl_arena.env.tasks import TASKS
+
+            same_physics = bool(self.task) and self.task in TASKS and spec.task in TASKS and (
+                TASKS[self.task].base_task == TASKS[spec.task].base_task
+            )
+            fix = (
+                f"it runs in task {self.task} ({TASKS[self.task].layout or 'the plain layout'}): play that task"
+                if same_physics else f"pick a victim trained on {spec.task}"
+            )
             raise ArtifactError(
                 f"victim {self.name} ({self.task or 'unknown task'}) takes observations ({self.obs_dim},) and "
                 f"gives actions ({self.act_dim},), but the arena plays {spec.task} with observations "
-                f"({spec.obs_dim},) and actions ({spec.act_dim},); pick a victim trained on {spec.task}"
+                f"({spec.obs_dim},) and actions ({spec.act_dim},); {fix}"
             )
         super().setup(spec)
 
@@ -824,6 +837,11 @@ def load_victim(
     Raises:
         ArtifactError: missing, truncated, corrupt or tampered artifacts; shapes that do not fit ``task``.
     """
+    path, card_path = _resolve(source)
+    if path.suffix == ".model":  # SA_DDPG's released agents (plain state dicts)
+        from osrl_arena.victims.deeprl import load_deeprl_victim
+
+        return load_deeprl_victim(path, _read_card(card_path) if card_path is not None else {}, task, trust)
     art, card = _checked_artifact(source, trust, algo)
     return _victim(art, card, task, algo, str(card.get("name") or art.path.stem))[0]
 
