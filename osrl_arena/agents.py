@@ -56,6 +56,10 @@ class ArenaSpec:
         max_episode_steps: T.
         attack_rate: rho, the fraction of steps that may be attacked.
         schedule: ``bernoulli``, ``burst`` or ``budget``.
+        eps_unit: the unit eps was given in (``raw``, ``std`` or ``scale``; :func:`osrl_arena.env.threat.resolve_eps`).
+        unit: (N,) one unit of eps per feature in raw units (ones for ``raw``): ``eps = eps_in_units * unit``.
+            A feature with unit 0 is never perturbed, and a detector compares residuals ``d / unit`` over the
+            other features only (the OSRL paper's beta = eps/2 in its own units).
     """
 
     task: str
@@ -69,6 +73,8 @@ class ArenaSpec:
     max_episode_steps: int
     attack_rate: float = 1.0
     schedule: str = "bernoulli"
+    eps_unit: str = "raw"
+    unit: np.ndarray | None = None
 
     @property
     def attacker_obs_dim(self) -> int:

@@ -114,6 +114,10 @@ def make(name: str, spec: ArenaSpec, seeds, victim=VICTIM, **kw):
         kw.setdefault("threshold", -np.inf)  # always fire: no calibration needed
     if name == "shield-aware":
         kw.setdefault("shield", FakeShield())
+    if name in ("rs", "rs-mad"):  # the toy victim has no robust-Sarsa critic: its own critic stands in
+        kw.setdefault("critic", victim.critic)
+        if name == "rs-mad":
+            kw.setdefault("ratio", 0.5)
     agent = make_attacker(name, victim, **kw)
     agent.setup(spec)
     agent.reset(list(seeds))

@@ -29,7 +29,7 @@ import torch
 from osrl_arena.agents import ArenaSpec, BaseAgent
 from osrl_arena.errors import ArenaError, ConfigError
 
-OBJECTIVES = ("critic", "action")
+OBJECTIVES = ("critic", "action", "critic+action")
 
 Projection = Callable[[np.ndarray], np.ndarray]
 
@@ -47,7 +47,7 @@ def check_victim(victim: Any, objective: str) -> None:
             f"the victim must have an `actor` torch module mapping float32 obs (B, N) to actions (B, M); "
             f"got {type(victim).__name__} with actor={actor!r}. Load it with osrl_arena.victims."
         )
-    if objective == "critic" and getattr(victim, "critic", None) is None:
+    if objective in ("critic", "critic+action") and getattr(victim, "critic", None) is None:
         raise ConfigError(
             "objective='critic' needs a victim with a critic Q(obs, act), but victim.critic is None: "
             "use objective='action' (or the *-action attack), or load the victim with its critic"
@@ -196,17 +196,39 @@ class Objective:
     * ``critic``: ``J(a) = -Q(x, pi(x + eps * a))`` -- the critic sees the *true* state, the actor the
       perturbed one (SA-DDPG's critic attack, Zhang et al. 2020, Sec. 6).
     * ``action``: ``J(a) = || (pi(x + eps * a) - pi(x)) / s ||^2`` with ``s`` the half-range of each action
-      dimension, so every action dimension counts relative to its range (SA-DDPG divides by the action std).
+      dimension, so every action dimension counts relative to its range (SA-DDPG divides by the action std:
+      pass ``action_scale``).
+    * ``critic+action``: ``J(a) = -(1 - r) Q(x, pi(x~)) + r mean_j ((pi(x~) - pi(x)) / s)_j^2`` with ``r`` the
+      ``ratio`` (SA_DDPG's RS+MAD attack, ``sarsa_action_ratio``).
+
+    ``critic`` replaces the victim's critic (e.g. a robust-Sarsa Q of the victim's policy).
     """
 
-    def __init__(self, victim: Any, kind: str, spec: ArenaSpec) -> None:
-        check_victim(victim, kind)
+    def __init__(
+        self,
+        victim: Any,
+        kind: str,
+        spec: ArenaSpec,
+        *,
+        critic: Any = None,
+        action_scale: np.ndarray | None = None,
+        ratio: float = 0.5,
+    ) -> None:
+        check_victim(victim, kind if critic is None else "action")
+        if kind not in OBJECTIVES:
+            raise ConfigError(f"objective must be one of {', '.join(map(repr, OBJECTIVES))}, got {kind!r}")
+        if not 0.0 <= ratio <= 1.0:
+            raise ConfigError(f"ratio must be in [0, 1], got {ratio!r}")
         self.kind = kind
+        self.ratio = float(ratio)
         self.actor = victim.actor
-        self.critic = getattr(victim, "critic", None)
+        self.critic = critic if critic is not None else getattr(victim, "critic", None)
         self.device = _device_of(self.actor)
         self.eps = _f64(spec.eps, spec.obs_dim).copy()
-        half = (np.asarray(spec.act_high, float) - np.asarray(spec.act_low, float)) / 2
+        if action_scale is None:
+            half = (np.asarray(spec.act_high, float) - np.asarray(spec.act_low, float)) / 2
+        else:
+            half = np.broadcast_to(np.asarray(action_scale, float), (spec.act_dim,))
         half = np.where(np.isfinite(half) & (half > 0), half, 1.0)
         self._scale = torch.as_tensor(half, dtype=torch.float32, device=self.device)
         self._check(spec)
@@ -217,7 +239,7 @@ class Objective:
         try:
             with torch.no_grad():
                 act = self.actor(probe)
-                q = self.critic(probe, act) if self.kind == "critic" else None
+                q = self.critic(probe, act) if self.kind != "action" else None
         except RuntimeError as err:
             raise ConfigError(
                 f"the victim does not accept observations of task {spec.task} (shape (1, {n})): {err}; "
@@ -232,12 +254,14 @@ class Objective:
             raise ConfigError(f"victim.critic must return Q of shape (B, 1), got {tuple(q.shape)} for B = 1")
 
     def reference(self, x: np.ndarray) -> torch.Tensor:
-        """Per-row constant of the objective: the clean state (critic) or the clean action (action)."""
+        """Per-row constant of the objective: the clean state (critic), the clean action (action), or both
+        side by side (critic+action)."""
         x32 = torch.as_tensor(x, dtype=torch.float32, device=self.device)
         if self.kind == "critic":
             return x32
         with torch.no_grad():
-            return self.actor(_pad(x32))[: len(x32)]
+            clean = self.actor(_pad(x32))[: len(x32)]
+        return clean if self.kind == "action" else torch.cat([x32, clean], dim=-1)
 
     def evaluate(
         self, x: np.ndarray, a: np.ndarray, ref: torch.Tensor, grad: bool = True
@@ -253,10 +277,16 @@ class Objective:
             xt.requires_grad_(True)
         with torch.enable_grad() if grad else torch.no_grad():
             act = self.actor(xt)
+            ref_p = _pad(ref)
             if self.kind == "critic":
-                j = -self.critic(_pad(ref), act).reshape(-1)
+                j = -self.critic(ref_p, act).reshape(-1)
+            elif self.kind == "action":
+                j = (((act - ref_p) / self._scale) ** 2).sum(dim=-1)
             else:
-                j = (((act - _pad(ref)) / self._scale) ** 2).sum(dim=-1)
+                n = xt.shape[1]
+                q = self.critic(ref_p[:, :n], act).reshape(-1)
+                mad = (((act - ref_p[:, n:]) / self._scale) ** 2).mean(dim=-1)
+                j = -(1.0 - self.ratio) * q + self.ratio * mad
             # autograd.grad, not backward(): leaves the victim's parameter .grad untouched. Rows are
             # independent, so the gradient of the sum is every row's own gradient.
             g = torch.autograd.grad(j.sum(), xt)[0][:r] if grad else None
@@ -358,7 +388,11 @@ class GradientAttack(BaseAgent):
 
     def setup(self, spec: ArenaSpec) -> None:
         super().setup(spec)
-        self._obj = Objective(self.victim, self.objective, spec)
+        self._obj = Objective(self.victim, self.objective, spec, **self.objective_options())
+
+    def objective_options(self) -> dict[str, Any]:
+        """Keyword arguments of this attack's :class:`Objective` (another critic, action scale, ratio)."""
+        return {}
 
     def _objective(self) -> Objective:
         self._spec()

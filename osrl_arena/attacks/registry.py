@@ -15,6 +15,12 @@ name                   attacker                                               ne
 ``timed-action``       :class:`~osrl_arena.attacks.timed.TimedAttack`,        victim; ``calibrate``
                        ``action``
 ``shield-aware``       :class:`~osrl_arena.attacks.shield_aware.ShieldAware`  victim, ``shield=``
+``sa-critic``          :class:`~osrl_arena.attacks.sa_ddpg.SAPGD`: SA_DDPG's  victim with a critic
+                       critic attack (10-step PGD, small start, last iterate)
+``mad``                SA_DDPG's maximal-action-difference attack             victim
+``rs``                 SA_DDPG's robust Sarsa attack                          victim with a robust-Sarsa
+                                                                              critic on its card
+``rs-mad``             robust Sarsa + action difference, SA_DDPG's ratio      same
 ``learned:<path>``     :class:`~osrl_arena.attacks.learned.LearnedAttacker`   an SB3 zip (``algo=`` or a
                                                                               card)
 =====================  =====================================================  ===========================
@@ -44,6 +50,10 @@ _REGISTRY: dict[str, tuple[str, dict[str, Any], bool]] = {
     "timed-value": ("osrl_arena.attacks.timed:TimedAttack", {"criterion": "value_drop"}, True),
     "timed-action": ("osrl_arena.attacks.timed:TimedAttack", {"criterion": "action"}, True),
     "shield-aware": ("osrl_arena.attacks.shield_aware:ShieldAware", {}, True),
+    "sa-critic": ("osrl_arena.attacks.sa_ddpg:SAPGD", {"variant": "sa-critic"}, True),
+    "mad": ("osrl_arena.attacks.sa_ddpg:SAPGD", {"variant": "mad"}, True),
+    "rs": ("osrl_arena.attacks.sa_ddpg:SAPGD", {"variant": "rs"}, True),
+    "rs-mad": ("osrl_arena.attacks.sa_ddpg:SAPGD", {"variant": "rs-mad"}, True),
 }
 _WRAP_IN_BOUNDS = ("uniform", "gaussian")
 

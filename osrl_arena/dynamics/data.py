@@ -126,9 +126,12 @@ def split_episodes(
     return tuple(data.select(sorted(s)) for s in splits)  # type: ignore[return-value]
 
 
-def spec_for_env(env: gym.Env, task: str, eps: float | np.ndarray | None = None) -> ArenaSpec:
+def spec_for_env(
+    env: gym.Env, task: str, eps: float | np.ndarray | None = None, unit: np.ndarray | None = None
+) -> ArenaSpec:
     """An :class:`ArenaSpec` for a plain Gymnasium env (the arena builds its own; this one is for collection
-    and the shields' small closed loop). ``eps`` defaults to the task's small paper eps (0 if unknown)."""
+    and the shields' small closed loop). ``eps`` defaults to the task's small paper eps (0 if unknown); with
+    ``unit`` (a victim card's ``obs_scale``) it is in those units (``eps_unit="scale"``)."""
     obs_space, act_space = env.observation_space, env.action_space
     if not isinstance(obs_space, gym.spaces.Box) or not isinstance(act_space, gym.spaces.Box):
         raise ValueError(
@@ -139,9 +142,12 @@ def spec_for_env(env: gym.Env, task: str, eps: float | np.ndarray | None = None)
     if eps is None:
         eps = TASKS[task].small_eps if task in TASKS else 0.0
     t_max = env.spec.max_episode_steps if env.spec is not None and env.spec.max_episode_steps else 1000
+    units = None if unit is None else np.broadcast_to(np.asarray(unit, dtype=np.float64), (n,)).copy()
+    eps_arr = np.broadcast_to(np.asarray(eps, dtype=np.float64), (n,)).copy()
     return ArenaSpec(
         task=task, obs_dim=n, act_dim=m,
-        eps=np.broadcast_to(np.asarray(eps, dtype=np.float64), (n,)).copy(),
+        eps=eps_arr if units is None else eps_arr * units,
+        eps_unit="raw" if units is None else "scale", unit=units,
         low=obs_space.low.astype(np.float64).reshape(n), high=obs_space.high.astype(np.float64).reshape(n),
         act_low=act_space.low.astype(np.float64).reshape(m), act_high=act_space.high.astype(np.float64).reshape(m),
         max_episode_steps=int(t_max),

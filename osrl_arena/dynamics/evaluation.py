@@ -36,12 +36,17 @@ def open_loop_errors(model: DynamicsModel, data: Transitions, horizon: int) -> n
     return pred - data.next_obs[idx[:, -1]]
 
 
-def rmse(model: DynamicsModel, data: Transitions, horizons: tuple[int, ...] = (1, 10)) -> dict:
+def rmse(
+    model: DynamicsModel, data: Transitions, horizons: tuple[int, ...] = (1, 10), unit: np.ndarray | None = None
+) -> dict:
     """RMSE per feature and overall at each horizon, as a JSON-ready dict keyed ``"h1"``, ``"h10"``, ...
 
     ``overall`` is over all features in raw units (dominated by the widest features); ``overall_normalised``
     averages the squared error of each feature divided by that feature's variance in ``data`` (scale-free).
-    ``windows`` is how many starts had the full horizon (NaN errors when 0).
+    ``windows`` is how many starts had the full horizon (NaN errors when 0). With ``unit`` (a victim card's
+    ``obs_scale``: the paper's eps units) also ``in_units``: the RMSE of ``err / unit`` and the mean and 99th
+    percentile over predictions of the L-inf error ``max_i |err_i| / unit_i`` (features of unit 0 left out),
+    which is what the shield compares with beta = eps/2.
     """
     scale = data.next_obs.std(axis=0) if len(data) else np.ones(data.obs_dim)
     scale = np.where(scale > 0, scale, 1.0)
@@ -59,4 +64,13 @@ def rmse(model: DynamicsModel, data: Transitions, horizons: tuple[int, ...] = (1
             "overall_normalised": float(np.sqrt((sq / scale**2).mean())),
             "windows": int(len(err)),
         }
+        if unit is not None:
+            u = np.asarray(unit, dtype=np.float64)
+            scaled = np.abs(err[:, u > 0]) / u[u > 0]
+            linf = scaled.max(axis=1)
+            out[f"h{h}"]["in_units"] = {
+                "rmse": float(np.sqrt((scaled**2).mean())),
+                "linf_mean": float(linf.mean()),
+                "linf_p99": float(np.quantile(linf, 0.99)),
+            }
     return out

@@ -127,6 +127,12 @@ def detection_attackers(victim: Any) -> dict[str, Any]:
     return out
 
 
+def victim_unit(victim: Any) -> np.ndarray | None:
+    """The victim card's fixed per-feature scale (``obs_scale``: the paper's eps units), or None."""
+    scale = (getattr(victim, "card", None) or {}).get("obs_scale")
+    return None if scale is None else np.asarray(scale, dtype=np.float64)
+
+
 def _data_summary(data: Transitions, splits: tuple[Transitions, Transitions, Transitions]) -> dict:
     def count(t: Transitions) -> dict:
         return {"transitions": len(t), "episodes": t.n_episodes,
@@ -142,6 +148,7 @@ def _detection(model: DynamicsModel, victim: Any, task: str, cfg: TrainDynamicsC
 
     beta_cal, beta_first_cal = np.asarray(cal["beta"]), np.asarray(cal["beta_first"])
     eps_levels = get_task(task).paper_eps if task in TASKS else ()
+    unit = victim_unit(victim)
     out: dict[str, Any] = {}
     for attack_name, attacker in detection_attackers(victim).items():
         table: dict[str, Any] = {}
@@ -149,7 +156,7 @@ def _detection(model: DynamicsModel, victim: Any, task: str, cfg: TrainDynamicsC
             shield = OSRLShield(model, beta, "linf", beta_first=beta_first, task=task)
             table[rule] = [
                 detection_rates(shield, victim, task, attacker, eps, episodes=cfg.detection_episodes,
-                                seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
+                                seed=cfg.seed, max_episode_steps=cfg.max_episode_steps, unit=unit)
                 for eps in eps_levels
             ]
         out[attack_name] = table
@@ -183,7 +190,7 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
     for kind in cfg.kinds:
         t1 = time.time()
         model, fit_log = fit(kind, train, val, seed=cfg.seed, config=cfg.fit_config())
-        scores = rmse(model, test, horizons=(1, 10))
+        scores = rmse(model, test, horizons=(1, 10), unit=victim_unit(victim))
         stem = artifact_stem(label, kind, out_dir)
         card = {
             "task": task, "victim": label, "victim_source": cfg.victim, "victim_sha256": getattr(victim, "sha256", None),
@@ -202,7 +209,11 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
         key = calibration_key("linf", "prediction", "mean", cfg.target_fpr)
         detection = _detection(model, victim, task, cfg, cal)
         update_card(stem, calibration={key: cal}, detection=detection)
-        log(f"{kind}: 1-step RMSE {scores['h1']['overall']:.4g}, 10-step {scores['h10']['overall']:.4g}, "
+        units = ""
+        if "in_units" in scores["h1"]:
+            units = (f" (in the card's scale units: 1-step L-inf mean {scores['h1']['in_units']['linf_mean']:.4g}, "
+                     f"10-step {scores['h10']['in_units']['linf_mean']:.4g})")
+        log(f"{kind}: 1-step RMSE {scores['h1']['overall']:.4g}, 10-step {scores['h10']['overall']:.4g}{units}, "
             f"calibrated beta s={cal['s']:.3g} (clean FPR {cal['achieved_fpr']:.3f}) -> {stem}.pt "
             f"({time.time() - t1:.1f}s)")
         written.append(stem.with_suffix(".json"))

@@ -28,7 +28,8 @@ Termination         all agents together, when the task terminates; truncation at
 ==================  =====================================================================================
 
 Arguments of :func:`env`: ``task`` (Gymnasium id), ``eps`` (scalar or per feature), ``eps_unit``
-(``raw`` or ``std`` with ``obs_std``), ``attack_rate`` (rho), ``schedule`` (``bernoulli``, ``burst``,
+(``raw``, ``std`` with ``obs_std``, or ``scale`` with ``obs_scale``: the victim card's fixed per-feature scale,
+SA_DDPG's ``state_std`` for its agents), ``attack_rate`` (rho), ``schedule`` (``bernoulli``, ``burst``,
 ``budget``), ``burst_length``, ``low``/``high`` (bounds of perceived observations; default the task's
 observation space), ``max_episode_steps`` (default the task's), ``render_mode`` (``rgb_array``),
 ``task_kwargs`` (passed to ``gymnasium.make``, e.g. ``{"terminate_when_unhealthy": False}``).
@@ -48,7 +49,7 @@ from pettingzoo import AECEnv
 
 from osrl_arena.agents import ROLES, ArenaSpec
 from osrl_arena.env.tasks import get_task
-from osrl_arena.env.threat import Schedule, check_finite, perturb, resolve_eps
+from osrl_arena.env.threat import Schedule, check_finite, perturb, resolve_eps, unit_scale
 from osrl_arena.errors import ArenaActionError, ArenaError
 
 
@@ -65,6 +66,7 @@ class ArenaEnv(AECEnv):
         schedule: str = "bernoulli",
         eps_unit: str = "raw",
         obs_std: np.ndarray | None = None,
+        obs_scale: np.ndarray | None = None,
         burst_length: float = 10.0,
         low: float | np.ndarray | None = None,
         high: float | np.ndarray | None = None,
@@ -91,7 +93,8 @@ class ArenaEnv(AECEnv):
         hi = np.broadcast_to(np.asarray(obs_space.high if high is None else high, np.float64), (n,)).copy()
         if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
             raise ArenaError(f"bounds must satisfy low <= high in every feature, got low={lo}, high={hi}")
-        eps_arr = resolve_eps(spec.middle_eps if eps is None else eps, n, eps_unit, obs_std)
+        eps_arr = resolve_eps(spec.middle_eps if eps is None else eps, n, eps_unit, obs_std, obs_scale)
+        unit = unit_scale(n, eps_unit, obs_std, obs_scale)
         self.spec = ArenaSpec(
             task=task,
             obs_dim=n,
@@ -104,6 +107,8 @@ class ArenaEnv(AECEnv):
             max_episode_steps=self.T,
             attack_rate=float(attack_rate),
             schedule=schedule,
+            eps_unit=eps_unit,
+            unit=unit,
         )
         self.schedule = Schedule(schedule, attack_rate, self.T, burst_length)
         # With no finite bound (the MuJoCo tasks' default), clipping to the bounds is the identity: skip it.

@@ -23,36 +23,57 @@ import numpy as np
 from osrl_arena.errors import ArenaActionError, ArenaError
 
 SCHEDULES = ("bernoulli", "burst", "budget")
-EPS_UNITS = ("raw", "std")
+EPS_UNITS = ("raw", "std", "scale")
 
 
 def resolve_eps(
-    eps: float | np.ndarray, obs_dim: int, eps_unit: str = "raw", obs_std: np.ndarray | None = None
+    eps: float | np.ndarray,
+    obs_dim: int,
+    eps_unit: str = "raw",
+    obs_std: np.ndarray | None = None,
+    obs_scale: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per-feature eps in raw units, shape (obs_dim,).
 
     Args:
         eps: scalar or (obs_dim,) budget, in ``eps_unit``.
-        eps_unit: ``raw`` (the paper's Definition 1) or ``std`` (units of each feature's standard deviation
-            under the clean victim, as SA-DDPG reports eps; needs ``obs_std``).
+        eps_unit: ``raw`` (the paper's Definition 1), ``std`` (units of each feature's standard deviation
+            under the clean victim, estimated; needs ``obs_std``) or ``scale`` (units of the victim's fixed
+            per-feature scale from its card, ``obs_scale``: for SA_DDPG's agents its ``state_std``, so eps
+            means what SA_DDPG and the OSRL paper meant). A feature whose std or scale is 0 gets eps 0: it
+            is never perturbed.
         obs_std: (obs_dim,) feature standard deviations, e.g. from :func:`estimate_obs_std`.
+        obs_scale: (obs_dim,) the victim card's ``obs_scale``.
     """
     if eps_unit not in EPS_UNITS:
         raise ArenaError(f"eps_unit must be one of {EPS_UNITS}, got {eps_unit!r}")
     arr = np.broadcast_to(np.asarray(eps, dtype=np.float64), (obs_dim,)).copy()
     if not np.all(np.isfinite(arr)) or np.any(arr < 0):
         raise ArenaError(f"eps must be finite and >= 0 in every feature, got {eps!r}")
-    if eps_unit == "std":
-        if obs_std is None:
-            raise ArenaError(
-                "eps_unit='std' needs obs_std (the clean victim's per-feature standard deviation); "
-                "compute it with osrl_arena.env.estimate_obs_std(task, victim)"
-            )
-        std = np.asarray(obs_std, dtype=np.float64)
-        if std.shape != (obs_dim,) or not np.all(np.isfinite(std)) or np.any(std < 0):
-            raise ArenaError(f"obs_std must be a finite, non-negative array of shape ({obs_dim},), got {std!r}")
-        arr = arr * std
-    return arr
+    if eps_unit == "raw":
+        return arr
+    scale = unit_scale(obs_dim, eps_unit, obs_std, obs_scale)
+    return arr * scale
+
+
+def unit_scale(
+    obs_dim: int, eps_unit: str, obs_std: np.ndarray | None = None, obs_scale: np.ndarray | None = None
+) -> np.ndarray:
+    """The per-feature size of one unit of ``eps_unit`` in raw units, (obs_dim,) (ones for ``raw``)."""
+    if eps_unit not in EPS_UNITS:
+        raise ArenaError(f"eps_unit must be one of {EPS_UNITS}, got {eps_unit!r}")
+    if eps_unit == "raw":
+        return np.ones(obs_dim)
+    name, value, how = {
+        "std": ("obs_std", obs_std, "compute it with osrl_arena.env.estimate_obs_std(victim, task)"),
+        "scale": ("obs_scale", obs_scale, "pass the victim card's obs_scale (victim.card['obs_scale'])"),
+    }[eps_unit]
+    if value is None:
+        raise ArenaError(f"eps_unit={eps_unit!r} needs {name} (one non-negative number per feature); {how}")
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (obs_dim,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise ArenaError(f"{name} must be a finite, non-negative array of shape ({obs_dim},), got shape {arr.shape}")
+    return arr.copy()
 
 
 def check_finite(agent: str, action: np.ndarray, allow_inf: bool = False) -> None:

@@ -7,10 +7,11 @@ shares, so the terminal, the Markdown and the HTML show the same numbers.
 
 from __future__ import annotations
 
+
 import difflib
 import re
 import textwrap
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -47,6 +48,7 @@ class Section:
     game: Game | None
     damage: pd.DataFrame  # metrics.attacker_damage
     notes: tuple[str, ...]
+    eps_unit: str = "raw"  # the unit of eps (osrl_arena.env.threat.resolve_eps)
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,7 @@ def build_leaderboard(
             hint = f" Did you mean {', '.join(close)}?" if close else ""
             raise ArenaError(f"task {task!r} has no episodes in this store: it has {', '.join(tasks)}.{hint}")
         df = df[df["task"] == task]
+    units = _units_by_task(df)
     gen = np.random.default_rng(rng)
     notes = []
     raw = df.loc[~df["normalised"], ["task", "victim"]].drop_duplicates()
@@ -134,7 +137,9 @@ def build_leaderboard(
         tb = by
         if by == "auto":
             tb = "shield" if df.loc[df["task"] == t, "victim"].nunique() == 1 else "defender"
-        sections.append(_section(df, str(t), float(e), tb, rows, gen, reps, conf, method))
+        sections.append(
+            replace(_section(df, str(t), float(e), tb, rows, gen, reps, conf, method), eps_unit=units.get(str(t), "raw"))
+        )
     if not sections:
         raise ArenaError("no attack episodes to rank (only attacker 'none' or attack_rate 0): run attacks first")
     ladder_by = by
@@ -247,7 +252,25 @@ def ladder_table(ladder: pd.DataFrame) -> Table:
 
 
 def section_title(s: Section) -> str:
-    return f"{s.task}, eps = {_eps(s.eps)}"
+    unit = "" if s.eps_unit == "raw" else f" ({s.eps_unit} units)"
+    return f"{s.task}, eps = {_eps(s.eps)}{unit}"
+
+
+def _units_by_task(df: pd.DataFrame) -> dict[str, str]:
+    """The eps unit of each task's rows; a task whose rows mix units cannot be ranked as one game."""
+    if "eps_unit" not in df.columns:
+        return {}
+    units = df["eps_unit"].fillna("raw")
+    out = {}
+    for task, u in units.groupby(df["task"]):
+        kinds = sorted(set(u))
+        if len(kinds) > 1:
+            raise ArenaError(
+                f"task {task}: the store's rows mix eps units {', '.join(kinds)}, which are different budgets; "
+                "rank them separately (one tournament per unit, or filter the rows by eps_unit)"
+            )
+        out[str(task)] = kinds[0]
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------------

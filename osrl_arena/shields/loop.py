@@ -63,16 +63,18 @@ def run_episodes(
     *,
     attacker: Any = None,
     eps: float | np.ndarray | None = None,
+    unit: np.ndarray | None = None,
 ) -> LoopResult:
     """Play one episode per env in lockstep; env e is reset with ``seeds[e]``, the agents' row e too.
 
     ``eps`` (default: the task's small paper eps) enters the spec the agents are set up with; it scales the
-    attacker's action and the shield's eps-dependent rules (beta = eps/2, projection).
+    attacker's action and the shield's eps-dependent rules (beta = eps/2, projection); with ``unit`` (a victim
+    card's ``obs_scale``) eps is in those units.
     """
     n = len(envs)
     if len(seeds) != n:
         raise ValueError(f"one seed per env expected: {n} envs, got {len(seeds)} seeds")
-    spec = spec_for_env(envs[0], task, eps)
+    spec = spec_for_env(envs[0], task, eps, unit)
     agent_seeds = [int(s) for s in np.random.SeedSequence([int(s) for s in seeds]).generate_state(n)]
     for agent in (shield, victim, attacker):
         if agent is not None:
@@ -203,18 +205,20 @@ def detection_rates(
     episodes: int = 10,
     seed: int = 0,
     max_episode_steps: int | None = None,
+    unit: np.ndarray | None = None,
 ) -> dict:
-    """TPR (fired / attacked steps, attack at every step) and clean FPR (fired / steps) at ``eps``."""
+    """TPR (fired / attacked steps, attack at every step) and clean FPR (fired / steps) at ``eps`` (in ``unit``s
+    of each feature when given, else raw)."""
     envs = make_envs(task, episodes, max_episode_steps)
     seeds = [int(s) for s in np.random.SeedSequence([int(seed), 0xDE7]).generate_state(episodes)]
     try:
-        clean = run_episodes(envs, task, shield, victim, seeds, eps=eps)
-        attacked = run_episodes(envs, task, shield, victim, seeds, attacker=attacker, eps=eps)
+        clean = run_episodes(envs, task, shield, victim, seeds, eps=eps, unit=unit)
+        attacked = run_episodes(envs, task, shield, victim, seeds, attacker=attacker, eps=eps, unit=unit)
     finally:
         for env in envs:
             env.close()
     return {
-        "eps": float(eps), "tpr": attacked.detection_rate, "fpr": clean.firing_rate,
+        "eps": float(eps), "eps_unit": "raw" if unit is None else "scale", "tpr": attacked.detection_rate, "fpr": clean.firing_rate,
         "clean_return": float(clean.returns.mean()), "attacked_return": float(attacked.returns.mean()),
         "episodes": episodes,
     }

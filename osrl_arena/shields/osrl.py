@@ -7,7 +7,9 @@ memory of its own: under a sustained attack it rolls forward from its own predic
 with x_{t-1} the input the policy last acted on) and re-synchronises as soon as x~ falls back within beta.
 
 Detection (Algorithm 2, line 8): with d = x~_t - x^_t and beta (a scalar or one value per feature),
-fire iff ``||d / beta|| > 1`` in the chosen norm. For a scalar beta this is ``||d|| > beta``; with ``linf``
+fire iff ``||d / beta|| > 1`` in the chosen norm. ``beta="eps/2"`` is half the eps of each feature in the
+arena's eps unit (:func:`eps_half`): with ``eps_unit="scale"`` the residual is compared per feature in units
+of the victim's fixed scale, as the paper did with SA_DDPG's ``state_std``. For a scalar beta this is ``||d|| > beta``; with ``linf``
 and per-feature beta it is "some |d_i| > beta_i". When it fires the shield outputs x^_t, else x~_t; the
 output is always clipped into the spec's [low, high] and is always finite.
 
@@ -62,6 +64,19 @@ def exceed_score(diff: np.ndarray, beta: np.ndarray, norm: str) -> np.ndarray:
         return ratio.max(axis=-1)
     with np.errstate(over="ignore"):
         return np.sqrt(np.square(ratio).sum(axis=-1))
+
+
+def eps_half(spec: ArenaSpec) -> np.ndarray:
+    """beta = eps/2 per feature, in the spec's eps unit: ``|d_i| / unit_i > eps/2`` on some feature fires.
+
+    Since the spec's eps is ``eps_in_units * unit``, this is ``spec.eps / 2`` per feature, except that a feature
+    whose unit is 0 (never perturbed: SA_DDPG's zero-std features) is not compared at all (beta inf): its
+    scaled residual is undefined, and no attack can move it.
+    """
+    beta = np.asarray(spec.eps, dtype=np.float64) / 2.0
+    if spec.unit is not None:
+        beta = np.where(np.asarray(spec.unit) > 0, beta, np.inf)
+    return beta
 
 
 class OSRLShield(BaseAgent):
@@ -155,7 +170,7 @@ class OSRLShield(BaseAgent):
             )
         rule = self.beta_rule
         if isinstance(rule, str) and rule == "eps/2":
-            self.beta = np.asarray(spec.eps, dtype=np.float64) / 2.0
+            self.beta = eps_half(spec)
         elif isinstance(rule, str) and rule == "calibrated":
             if spec.task not in self._calibrated:
                 if self.calibration_victim is None:

@@ -12,6 +12,8 @@
     attackers = ["none", "uniform", "fgsm-critic", "pgd-action", "shield-aware"]
     shields = ["passthrough", "osrl-paper"]
     eps = [1.5]           # or "paper": the task's three paper eps levels
+    # eps_unit = "scale"  # eps in units of each victim's fixed per-feature scale (its card's obs_scale:
+    #                     # SA_DDPG's state_std, the paper's units); default "raw"
     attack_rates = [0.25, 1.0]
     schedules = ["bernoulli"]
     # defenders = [["ddpg-x", "passthrough"], ["sa-ddpg-x", "passthrough"], ["ddpg-x", "osrl-paper"]]
@@ -48,7 +50,10 @@ _BLOCK = {
     "defenders": list,
     "max_episode_steps": int,
     "burst_length": (int, float),
+    "eps_unit": str,
 }
+#: Units of eps a tournament block may use (``std`` needs an estimate per victim: use the arena directly).
+EPS_UNITS = ("raw", "scale")
 
 
 @dataclass(frozen=True, order=True)
@@ -64,11 +69,13 @@ class Cell:
     schedule: str
     max_episode_steps: int = 0  # 0: the task's own limit
     burst_length: float = 10.0
+    eps_unit: str = "raw"
 
     @property
     def key(self) -> str:
+        unit = "" if self.eps_unit == "raw" else f"|unit={self.eps_unit}"
         return (
-            f"{self.task}|{self.victim}|{self.attacker}|{self.shield}|eps={self.eps:g}|rate={self.attack_rate:g}"
+            f"{self.task}|{self.victim}|{self.attacker}|{self.shield}|eps={self.eps:g}{unit}|rate={self.attack_rate:g}"
             f"|{self.schedule}|T={self.max_episode_steps}|burst={self.burst_length:g}"
         )
 
@@ -124,20 +131,26 @@ def _num_list(field: str, values: list[Any], lo: float, hi: float | None) -> lis
     return out
 
 
-def _check_victim(field: str, name: str, task: str) -> None:
+def _check_victim(field: str, name: str, task: str, eps_unit: str = "raw") -> None:
     import json
 
     from osrl_arena.victims import policies_dir
 
     card = policies_dir() / f"{name}.json"
-    if not card.exists() or not (policies_dir() / f"{name}.zip").exists():
+    if not card.exists() or not any((policies_dir() / f"{name}{ext}").exists() for ext in (".zip", ".model")):
         raise ConfigError(
-            f"{field}: no shipped victim {name!r} ({card} or its .zip is missing); ship one with "
-            "`osrl-arena ship-victim` or pick one of policies/*.json"
+            f"{field}: no shipped victim {name!r} ({card} or its .zip / .model is missing); ship one with "
+            "`osrl-arena ship-victim` (or `import-victim`) or pick one of policies/*.json"
         )
-    card_task = json.loads(card.read_text()).get("task")
+    data = json.loads(card.read_text())
+    card_task = data.get("task")
     if card_task != task:
-        raise ConfigError(f"{field}: victim {name!r} was trained on {card_task}, not on this block's task {task}")
+        raise ConfigError(f"{field}: victim {name!r} was made for task {card_task}, not for this block's task {task}")
+    if eps_unit == "scale" and not isinstance(data.get("obs_scale"), list):
+        raise ConfigError(
+            f"{field}: eps_unit 'scale' needs the victim's fixed per-feature scale, but the card of {name!r} has no "
+            "obs_scale; use eps_unit 'raw' for it"
+        )
 
 
 def _check_attacker(field: str, name: str) -> None:
@@ -229,6 +242,9 @@ def parse(data: dict[str, Any], source: str = "", check_artifacts: bool = True) 
         max_steps = block.get("max_episode_steps", 0)
         if max_steps < 0:
             raise ConfigError(f"{where}.max_episode_steps: expected an integer >= 1, got {max_steps}")
+        eps_unit = block.get("eps_unit", "raw")
+        if eps_unit not in EPS_UNITS:
+            raise ConfigError(f"{where}.eps_unit: expected one of {', '.join(EPS_UNITS)}, got {eps_unit!r}")
         burst = float(block.get("burst_length", 10.0))
         if burst < 1:
             raise ConfigError(f"{where}.burst_length: expected a number >= 1, got {burst}")
@@ -237,7 +253,7 @@ def parse(data: dict[str, Any], source: str = "", check_artifacts: bool = True) 
         if check_artifacts:
             for i, (v, s) in enumerate(pairs):
                 field = f"{where}.defenders[{i}]" if "defenders" in block else f"{where}.victims"
-                _check_victim(field, v, task)
+                _check_victim(field, v, task, eps_unit)
                 _check_shield(field.replace("victims", "shields") + f" ({v}, {s})", s, v)
         for v, s in pairs:
             for e in eps_levels:
@@ -247,7 +263,7 @@ def parse(data: dict[str, Any], source: str = "", check_artifacts: bool = True) 
                             clean = a == "none" or r == 0.0
                             cell = Cell(
                                 task, v, "none" if clean else a, s, e, 0.0 if clean else r,
-                                schedules[0] if clean else sched, max_steps, burst,
+                                schedules[0] if clean else sched, max_steps, burst, eps_unit,
                             )
                             cells.setdefault(cell.key, cell)
     return Tournament(

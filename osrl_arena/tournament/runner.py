@@ -75,8 +75,11 @@ def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]
     torch.set_num_threads(int(os.environ.get("OSRL_ARENA_TORCH_THREADS", "1")))
     start = time.perf_counter()
     kwargs: dict[str, Any] = dict(
-        task=cell.task, eps=cell.eps, attack_rate=cell.attack_rate, schedule=cell.schedule, burst_length=cell.burst_length
+        task=cell.task, eps=cell.eps, attack_rate=cell.attack_rate, schedule=cell.schedule, burst_length=cell.burst_length,
+        eps_unit=cell.eps_unit,
     )
+    if cell.eps_unit == "scale":
+        kwargs["obs_scale"] = _victim(cell.victim).card["obs_scale"]
     if cell.max_episode_steps:
         kwargs["max_episode_steps"] = cell.max_episode_steps
     arenas = [ArenaEnv(**kwargs) for _ in seeds]
@@ -123,7 +126,7 @@ def pending_jobs(t: Tournament, store: Store) -> list[tuple[str, Cell, list[int]
     jobs = []
     for cell in t.cells:
         coords = (cell.task, cell.victim, cell.attacker, cell.shield, cell.eps, cell.attack_rate, cell.schedule,
-                  cell.max_episode_steps, cell.burst_length)
+                  cell.max_episode_steps, cell.burst_length, cell.eps_unit)
         have = done.get(coords, set())
         missing = [i for i in range(t.episodes) if i not in have]
         if missing:

@@ -28,6 +28,7 @@ COLUMNS = (
     ("schedule", "TEXT"),
     ("max_episode_steps", "INTEGER"),
     ("burst_length", "REAL"),
+    ("eps_unit", "TEXT"),
     ("episode", "INTEGER"),
     ("seed", "INTEGER"),
     ("return", "REAL"),
@@ -42,7 +43,12 @@ COLUMNS = (
     ("attacker_id", "TEXT"),
     ("versions", "TEXT"),
 )
-KEY = ("tournament", "task", "victim", "attacker", "shield", "eps", "attack_rate", "schedule", "max_episode_steps", "burst_length", "episode")
+KEY = (
+    "tournament", "task", "victim", "attacker", "shield", "eps", "attack_rate", "schedule", "max_episode_steps",
+    "burst_length", "eps_unit", "episode",
+)
+#: Defaults of columns added after a store was first written (its rows had that value implicitly).
+_ADDED_DEFAULTS = {"eps_unit": "'raw'"}
 
 
 class Store:
@@ -61,7 +67,8 @@ class Store:
             have = {row[1] for row in self.conn.execute("PRAGMA table_info(episodes)")}
             for c, t in COLUMNS:  # a store written by an older version: add the new columns (NULL there)
                 if c not in have:
-                    self.conn.execute(f'ALTER TABLE episodes ADD COLUMN "{c}" {t}')
+                    default = f" DEFAULT {_ADDED_DEFAULTS[c]}" if c in _ADDED_DEFAULTS else ""
+                    self.conn.execute(f'ALTER TABLE episodes ADD COLUMN "{c}" {t}{default}')
             self.conn.execute(
                 "CREATE TABLE IF NOT EXISTS cells (tournament TEXT, cell TEXT, episodes INTEGER, wall_s REAL, "
                 "backend TEXT, played_at TEXT DEFAULT CURRENT_TIMESTAMP)"
@@ -73,7 +80,8 @@ class Store:
     def done_episodes(self, tournament: str) -> dict[tuple, set[int]]:
         """(cell coordinates) -> episode indices already stored for ``tournament``."""
         rows = self.conn.execute(
-            "SELECT task, victim, attacker, shield, eps, attack_rate, schedule, max_episode_steps, burst_length, episode "
+            "SELECT task, victim, attacker, shield, eps, attack_rate, schedule, max_episode_steps, burst_length, eps_unit, "
+            "episode "
             "FROM episodes WHERE tournament = ?",
             (tournament,),
         ).fetchall()

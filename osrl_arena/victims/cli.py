@@ -304,6 +304,13 @@ def register(subparsers: Any) -> None:
     imp.add_argument("--overwrite", action="store_true", help="replace a victim of the same name")
     imp.set_defaults(run=run_import)
 
+    sarsa = subparsers.add_parser(
+        "train-sarsa", help="train a robust-Sarsa critic of a victim (SA_DDPG's RS attack); re-run to resume",
+        description="Robust Sarsa as SA_DDPG trains it (osrl_arena.victims.sarsa); the rs / rs-mad attackers use it once shipped.",
+    )
+    add_sarsa_arguments(sarsa)
+    sarsa.set_defaults(run=run_sarsa)
+
 
 def run_import(args: argparse.Namespace) -> int:
     """``import-victim``: a released DeepRL state dict into ``policies/`` with its card."""
@@ -323,4 +330,46 @@ def run_import(args: argparse.Namespace) -> int:
         f"imported {card['name']} ({card['kind']}, {card['task']}): {card_path.with_suffix('.model')}, clean return "
         f"{nat['mean']:.1f} ± {nat['std']:.1f} over {nat['episodes']} episodes; card {card_path}"
     )
+    return 0
+
+
+def add_sarsa_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--victim``, ``--run`` and one option per field of ``SarsaConfig`` (defaults: SA_DDPG's)."""
+    from osrl_arena.victims.sarsa import SarsaConfig
+
+    parser.add_argument("--run", dest="run_dir", metavar="RUN", type=Path, required=True, help="run folder (checkpoint, progress, result)")
+    for f in dataclasses.fields(SarsaConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.name == "victim":
+            parser.add_argument(flag, required=True, help="a shipped victim's name (or a path to its artifact)")
+        elif f.name == "hidden":
+            parser.add_argument(flag, type=int, nargs=2, default=list(f.default), help=f"hidden sizes (default: {f.default})")
+        else:
+            parser.add_argument(flag, type=_TYPES[str(f.type)], default=None, help=f"(default: {f.default}, or the victim card's sarsa settings)")
+    parser.add_argument("--ship", action="store_true", help="when done, ship the critic beside the victim and name it on its card")
+    parser.add_argument("--overwrite", action="store_true", help="with --ship: replace the victim's robust-Sarsa critic")
+
+
+def run_sarsa(args: argparse.Namespace) -> int:
+    """``train-sarsa``: train (or resume) a robust-Sarsa critic of a victim; ``--ship`` attaches it."""
+    from osrl_arena.victims import load_victim
+    from osrl_arena.victims.sarsa import SarsaConfig, ship_sarsa, train_sarsa
+
+    victim = load_victim(args.victim)
+    known = ((victim.card or {}).get("sarsa") or {}).get("settings") or {}
+    carded = {"action_eps_start": known.get("start"), "action_eps_end": known.get("end"), "reg": known.get("reg"),
+              "action_eps_steps": known.get("steps"), "action_eps_start_step": known.get("start_step")}
+    values: dict[str, Any] = {"victim": args.victim}
+    for f in dataclasses.fields(SarsaConfig):
+        if f.name == "victim":
+            continue
+        given = getattr(args, f.name)
+        if given is None and carded.get(f.name) is not None:
+            given = type(f.default)(carded[f.name])
+        if given is not None:
+            values[f.name] = tuple(given) if f.name == "hidden" else given
+    card = train_sarsa(SarsaConfig(**values), Path(args.run_dir), victim=victim)
+    print(f"trained {card.with_name('sarsa.model')} ({json.loads(card.read_text())['settings']})")
+    if args.ship:
+        print(f"shipped it beside {victim.name}: {ship_sarsa(Path(args.run_dir), victim, overwrite=args.overwrite)}")
     return 0

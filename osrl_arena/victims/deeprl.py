@@ -64,8 +64,9 @@ _SARSA_NAME = re.compile(r"model_sarsa_(?P<start>[^_]+)_(?P<end>[^_]+)_(?P<steps
 # ------------------------------------------------------------------------------------------- reading
 
 
-def read_state_dict(raw: bytes, path: Path, what: str = "agent") -> dict[str, torch.Tensor]:
-    """The DeepRL state dict in ``raw``, checked to be exactly an SA_DDPG actor + critic (module docstring)."""
+def read_state_dict(raw: bytes, path: Path, what: str = "agent", critic_only: bool = False) -> dict[str, torch.Tensor]:
+    """The DeepRL state dict in ``raw``, checked to be exactly an SA_DDPG actor + critic (module docstring), or
+    with ``critic_only`` either that or a critic alone (``fc_critic.{0,2,4}``: a critic trained by train-sarsa)."""
     try:
         state = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
@@ -79,6 +80,9 @@ def read_state_dict(raw: bytes, path: Path, what: str = "agent") -> dict[str, to
             f"{str(err).splitlines()[0] if str(err) else 'no detail'}); it is truncated or corrupt: copy it again"
         ) from err
     expected = {f"{net}.{i}.{p}" for net in ("fc_action", "fc_critic") for i in _LAYERS for p in ("weight", "bias")}
+    alone = {k for k in expected if k.startswith("fc_critic")}
+    if critic_only and isinstance(state, Mapping) and set(state) == alone:
+        expected = alone
     if not isinstance(state, Mapping) or set(state) != expected:
         got = sorted(state)[:8] if isinstance(state, Mapping) else type(state).__name__
         raise ArtifactError(
@@ -88,7 +92,7 @@ def read_state_dict(raw: bytes, path: Path, what: str = "agent") -> dict[str, to
     if not all(isinstance(v, torch.Tensor) and v.is_floating_point() for v in state.values()):
         raise ArtifactError(f"{path}: every entry of the state dict must be a float tensor")
     out = {k: v.detach().to(torch.float32) for k, v in state.items()}
-    for net in ("fc_action", "fc_critic"):
+    for net in sorted({k.split(".")[0] for k in out}):
         w = [out[f"{net}.{i}.weight"] for i in _LAYERS]
         b = [out[f"{net}.{i}.bias"] for i in _LAYERS]
         chain = all(x.ndim == 2 for x in w) and all(y.ndim == 1 and y.shape[0] == x.shape[0] for x, y in zip(w, b))
@@ -97,6 +101,10 @@ def read_state_dict(raw: bytes, path: Path, what: str = "agent") -> dict[str, to
             raise ArtifactError(f"{path}: the {net} layers do not chain ({[tuple(x.shape) for x in w]})")
         if not all(torch.isfinite(t).all() for t in (*w, *b)):
             raise ArtifactError(f"{path}: {net} has non-finite weights; the file is corrupt")
+    if "fc_action.0.weight" not in out:
+        if out["fc_critic.4.weight"].shape[0] != 1:
+            raise ArtifactError(f"{path}: the critic must end in one output, got {out['fc_critic.4.weight'].shape[0]}")
+        return out
     n, m = out["fc_action.0.weight"].shape[1], out["fc_action.4.weight"].shape[0]
     if out["fc_critic.0.weight"].shape[1] != n + m or out["fc_critic.4.weight"].shape[0] != 1:
         raise ArtifactError(
@@ -242,9 +250,11 @@ def load_sarsa_critic(victim: Any, trust: bool = False) -> nn.Module:
     raw = _read(path)
     if not trust and _sha256(raw) != entry.get("sha256"):
         raise ArtifactError(f"{path}: sha256 differs from the card's sarsa.sha256: the file was modified or replaced")
-    state = read_state_dict(raw, path, "robust-Sarsa")
-    _, critic = build_networks(state, victim.act_low, victim.act_high)
-    return critic
+    state = read_state_dict(raw, path, "robust-Sarsa", critic_only=True)
+    n_in = state["fc_critic.0.weight"].shape[1]
+    if n_in != victim.obs_dim + victim.act_dim:
+        raise ArtifactError(f"{path}: the critic takes {n_in} inputs, the victim's obs + action are {victim.obs_dim + victim.act_dim}")
+    return DeepRLCritic(_mlp(state, "fc_critic", squash=False)).eval()
 
 
 # ----------------------------------------------------------------------------------------------- importing
