@@ -24,7 +24,7 @@ from pathlib import Path
 
 from osrl_arena.errors import ArenaError
 from osrl_arena.leaderboard.io import load_episodes
-from osrl_arena.leaderboard.paper_table import markdown_table
+from osrl_arena.leaderboard.paper_table import DEFENDERS, EXTRA_DEFENDERS, check_claims, markdown_table
 
 
 @dataclass
@@ -39,6 +39,9 @@ class Args:
     )
     tournament: str = field(default="paper", metadata={"help": "the tournament whose rows make the table"})
     attacker: str = field(default="fgsm-critic", metadata={"help": "the attacker of the attacked cells"})
+    extra: bool = field(default=False, metadata={"help": "add the SA-DDPG (SGLD) and OSRL (calibrated) columns"})
+    ci: bool = field(default=False, metadata={"help": "cells as mean [95% bootstrap CI] instead of mean ± std"})
+    claims: str | None = field(default=None, metadata={"help": "also test the paper's four claims; write them here"})
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -105,7 +108,9 @@ def main(argv: list[str] | None = None) -> int:
             df = df[df["tournament"] == args.tournament]
         if args.episodes is not None:
             df = df[df["episode"].astype(int) < args.episodes]
-        text = markdown_table(df, attacker=args.attacker)
+        defenders = DEFENDERS + (EXTRA_DEFENDERS if args.extra else ())
+        text = markdown_table(df, attacker=args.attacker, defenders=defenders, ci=args.ci)
+        claims = check_claims(df, attacker=args.attacker) if args.claims else []
     except ArenaError as err:
         print(f"reproduce_paper: error: {err}", file=sys.stderr)
         return 2
@@ -115,6 +120,11 @@ def main(argv: list[str] | None = None) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
         print(f"wrote {out}", file=sys.stderr)
+    if args.claims:
+        Path(args.claims).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.claims).write_text("\n".join(claims) + "\n")
+        print("\n".join(claims))
+        print(f"wrote {args.claims}", file=sys.stderr)
     return 0
 
 
