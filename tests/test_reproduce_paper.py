@@ -15,8 +15,10 @@ from osrl_arena.env.tasks import get_task
 from osrl_arena.leaderboard.io import load_episodes
 from osrl_arena.leaderboard.paper_table import (
     DEFENDERS,
+    EXTRA_DEFENDERS,
     PAPER,
     PAPER_TASKS,
+    check_claims,
     markdown_table,
     ours_table,
     paper_eps,
@@ -233,3 +235,42 @@ def test_script_run_plays_the_preset(store: Path, monkeypatch: pytest.MonkeyPatc
     assert script["main"](["--db", str(store), "--run", "--episodes", "2"]) == 0
     config = calls[2]
     assert re.search(r"(?m)^episodes = 2$", config) and 'name = "paper"' in config
+
+
+def test_released_agents_fill_the_columns_first_and_layout_variants_take_the_papers_row(store: Path) -> None:
+    """zhang2020-* (SA_DDPG's released agents) outrank the victims trained here; sa_ddpg/Ant-v5 is Ant's row;
+    the SGLD and calibrated-OSRL columns, CIs and the claims come along."""
+    s = Store(store)
+    released = [
+        ("zhang2020-ddpg-invertedpendulum", "none", "passthrough", 0.3, 0.0, [1000.0, 1000.0]),
+        ("zhang2020-ddpg-invertedpendulum", "fgsm-critic", "passthrough", 0.3, 0.25, [400.0, 600.0]),
+        ("zhang2020-sa-ddpg-sgld-invertedpendulum", "fgsm-critic", "passthrough", 0.3, 0.25, [990.0, 1000.0]),
+        ("zhang2020-ddpg-invertedpendulum", "fgsm-critic", "osrl-calibrated", 0.3, 0.25, [800.0, 900.0]),
+        ("zhang2020-ddpg-invertedpendulum", "fgsm-critic", "passthrough", 1.5, 0.25, [10.0, 20.0]),
+        ("zhang2020-ddpg-invertedpendulum", "fgsm-critic", "osrl-paper", 1.5, 0.25, [900.0, 950.0]),
+        (SA, "fgsm-critic", "passthrough", 1.5, 0.25, [100.0, 200.0]),
+    ]
+    for i, (v, a, sh, eps, rate, rets) in enumerate(released):
+        s.write_cell([_row(v, a, sh, eps, rate, k, r) for k, r in enumerate(rets)], "paper", f"z{i}", 0.0, "local")
+    s.write_cell([_row("zhang2020-ddpg-ant", "none", "passthrough", 0.2, 0.0, 0, 1800.0, task="sa_ddpg/Ant-v5")],
+                 "paper", "ant", 0.0, "local")
+    s.close()
+    df = load_episodes(store)
+    df = df[df["tournament"] == "paper"]
+    defenders = DEFENDERS + EXTRA_DEFENDERS
+    t = ours_table(df, defenders=defenders, ci=True)
+    cell = t.loc[(TASK, 0.3, 0.25)]
+    assert cell[("DDPG", "mean")] == 500.0  # the released agent's, not ddpg-invertedpendulum's 20
+    assert cell[("SA-DDPG", "mean")] == 950.0  # no released convex rows: the trained SA-DDPG fills it
+    assert cell[("SA-DDPG (SGLD)", "mean")] == 995.0 and cell[("OSRL (calibrated)", "mean")] == 850.0
+    assert 400.0 <= cell[("DDPG", "lo")] <= 500.0 <= cell[("DDPG", "hi")] <= 600.0
+    assert t.loc[("sa_ddpg/Ant-v5", 0.2, 0.0), ("DDPG", "mean")] == 1800.0
+    text = markdown_table(df, defenders=defenders, ci=True)
+    assert "### sa_ddpg/Ant-v5" in text and "### Ant-v5" not in text
+    assert "1800.0 [1800.0, 1800.0] (1771.33)" in text  # ours beside the paper's Ant value
+    claims = check_claims(df)
+    c3 = [line for line in claims if line.startswith(f"{TASK}: C3")]
+    assert len(c3) == 1 and ": held (eps 1.5: 25%: OSRL 925.0" in c3[0], claims
+    c2 = [line for line in claims if line.startswith(f"{TASK}: C2")]
+    assert len(c2) == 1 and ": held" in c2[0], claims  # 15 < 0.5 x 1000
+    assert all((": held" in line) or ("NOT held" in line) or ("not testable" in line) for line in claims)

@@ -398,7 +398,8 @@ def check_claims(df: pd.DataFrame, attacker: str = "fgsm-critic", schedule: str 
     out = []
     for task in dict.fromkeys(t.index.get_level_values("task")):
         mine = t.xs(task, level="task")
-        eps = sorted(set(mine.index.get_level_values("eps")) & set(paper_eps(task))) or sorted(set(mine.index.get_level_values("eps")))
+        counts = mine.xs("n", axis=1, level="stat").sum(axis=1).groupby(level="eps").sum()
+        eps = sorted(float(e) for e, k in counts.items() if k > 0)  # the eps levels with episodes
         if len(eps) < 2:
             continue
         small, large = eps[0], eps[-1]
