@@ -11,6 +11,9 @@ name                   what
 ``ship_victim``        slimmed zip + card in ``policies/``, natural return measured
 ``evaluate_victim``    natural returns over seeded episodes (reproduces the card)
 ``policies_dir``       where shipped victims live (``$OSRL_ARENA_POLICIES`` or ``policies/``)
+``import_victim``      a released SA_DDPG / DeepRL state dict -> ``policies/NAME.model`` + card
+``load_sarsa_critic``  the robust-Sarsa Q named on a victim's card (for the ``rs`` attacks)
+``train_sarsa``        train (or resume) such a critic (``osrl-arena train-sarsa``)
 =====================  ======================================================================
 """
 
@@ -20,6 +23,8 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from osrl_arena.victims.deeprl import import_victim, load_sarsa_critic
+    from osrl_arena.victims.sarsa import train_sarsa
     from osrl_arena.victims.sb3 import (
         ALGOS,
         SB3Actor,
@@ -36,6 +41,11 @@ if TYPE_CHECKING:
     )
 
 _LAZY = {
+    "import_victim": "osrl_arena.victims.deeprl",
+    "load_sarsa_critic": "osrl_arena.victims.deeprl",
+    "train_sarsa": "osrl_arena.victims.sarsa",
+}
+_LAZY |= {
     name: "osrl_arena.victims.sb3"
     for name in (
         "ALGOS",
