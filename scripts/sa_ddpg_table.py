@@ -12,13 +12,15 @@ SA_DDPG's README publishes (on the v2 tasks, mujoco-py 1.5/2.0).
 from __future__ import annotations
 
 import argparse
-import sqlite3
 import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy import stats
+
+from osrl_arena.errors import ArenaError
+from osrl_arena.leaderboard.io import load_episodes
+from osrl_arena.leaderboard.paper_table import mean_ci
 
 ATTACKS = {"uniform": "random", "sa-critic": "critic", "mad": "MAD", "rs": "RS", "rs-mad": "RS+MAD"}
 KINDS = {"zhang2020-ddpg": "Vanilla DDPG", "zhang2020-sa-ddpg-sgld": "SA-DDPG (SGLD)", "zhang2020-sa-ddpg-convex": "SA-DDPG (convex)"}
@@ -39,23 +41,13 @@ PUBLISHED = {
 }
 
 
-def ci(x: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
-    """Mean and its 95% percentile-bootstrap interval (2000 resamples, seeded)."""
-    x = np.asarray(x, dtype=float)
-    if len(x) < 2 or np.all(x == x[0]):
-        return float(x.mean()), float(x.mean()), float(x.mean())
-    res = stats.bootstrap((x,), np.mean, n_resamples=2000, confidence_level=0.95, method="percentile",
-                          random_state=np.random.default_rng(seed))
-    return float(x.mean()), float(res.confidence_interval.low), float(res.confidence_interval.high)
-
-
 def _fmt(v: float) -> str:
     return f"{v:.2f}" if abs(v) < 100 else f"{v:.0f}"
 
 
 def _cell(x: np.ndarray) -> str:
-    m, lo, hi = ci(x)
-    return f"{_fmt(m)} [{_fmt(lo)}, {_fmt(hi)}]"
+    lo, hi = mean_ci(x)
+    return f"{_fmt(float(np.mean(x)))} [{_fmt(lo)}, {_fmt(hi)}]"
 
 
 def table(df: pd.DataFrame) -> str:
@@ -75,9 +67,9 @@ def table(df: pd.DataFrame) -> str:
             worst = min(have, key=lambda a: have[a].mean()) if have else None
             pub_clean, pub_worst = PUBLISHED[short][list(KINDS).index(prefix)]
             cells = [(_cell(per[a]) if len(per[a]) else "—") for a in ATTACKS]
-            strongest = f"**{_fmt(have[worst].mean())}** ({ATTACKS[worst]}) ({_fmt(pub_worst)})" if worst else "—"
+            strongest = f"**{_fmt(have[worst].mean())}** ({ATTACKS[worst]}) ({pub_worst:g})" if worst else "—"
             lines.append(
-                f"| {task} | {label} | {_cell(clean) if len(clean) else '—'} ({_fmt(pub_clean)}) | "
+                f"| {task} | {label} | {_cell(clean) if len(clean) else '—'} ({pub_clean:g}) | "
                 + " | ".join(cells) + f" | {strongest} |"
             )
     return "\n".join(lines)
@@ -85,23 +77,25 @@ def table(df: pd.DataFrame) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--db", required=True, type=Path)
+    parser.add_argument("--db", required=True, type=Path, help="the results store, or its CSV export")
     parser.add_argument("--tournament", default="sa_ddpg_table")
     parser.add_argument("--out", type=Path, help="write the Markdown table here (default: print)")
     args = parser.parse_args(argv)
-    if not args.db.is_file():
-        print(f"sa_ddpg_table: error: --db {args.db} does not exist; run the tournament first", file=sys.stderr)
+    try:
+        df = load_episodes(args.db)
+    except ArenaError as err:
+        print(f"sa_ddpg_table: error: {err}", file=sys.stderr)
         return 2
-    with sqlite3.connect(f"file:{args.db}?mode=ro", uri=True) as conn:
-        df = pd.read_sql_query("SELECT * FROM episodes WHERE tournament = ?", conn, params=(args.tournament,))
+    df = df[df["tournament"] == args.tournament]
     if df.empty:
         print(f"sa_ddpg_table: error: no rows of tournament {args.tournament!r} in {args.db}", file=sys.stderr)
         return 2
     units = sorted(set(df["eps_unit"].fillna("raw")))
     eps = df.groupby("task")["eps"].first().to_dict()
     n = df.groupby(["task", "victim", "attacker"]).size()
+    count = f"{n.min()}" if n.min() == n.max() else f"{n.min()}–{n.max()}"
     head = (
-        f"Returns over {n.min()}–{n.max()} seeded episodes a cell (mean [95% bootstrap CI]), every step attacked, eps in "
+        f"Returns over {count} seeded episodes a cell (mean [95% bootstrap CI]), every step attacked, eps in "
         f"{' / '.join(units)} units at SA_DDPG's attack eps ({', '.join(f'{t} {e:g}' for t, e in eps.items())}). "
         "In parentheses: SA_DDPG's README (v2 tasks). Strongest: the lowest mean of the five attacks."
     )

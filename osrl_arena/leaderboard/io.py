@@ -22,7 +22,8 @@ def load_episodes(db_path: str | Path) -> pd.DataFrame:
 
     Args:
         db_path: a SQLite file with a table ``episodes`` holding the columns of
-            :data:`osrl_arena.leaderboard.metrics.EPISODE_COLUMNS` (more are kept).
+            :data:`osrl_arena.leaderboard.metrics.EPISODE_COLUMNS` (more are kept), or a ``.csv`` export of one
+            (``osrl-arena export --out rows.csv``: the results files committed beside the tables in ``docs/``).
 
     Returns:
         DataFrame, one row per episode.
@@ -34,6 +35,11 @@ def load_episodes(db_path: str | Path) -> pd.DataFrame:
     path = Path(db_path)
     if not path.is_file():
         raise ArenaError(f"results store {str(path)!r} not found: expected a SQLite file; pass the tournament's --db path")
+    if path.suffix.lower() == ".csv":
+        try:
+            return _checked(pd.read_csv(path), path)
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+            raise ArenaError(f"{str(path)!r} is not a CSV export of a results store ({err})") from err
     try:
         # Open read-only by URI: a plain connect() would create an empty database at a mistyped path.
         con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
@@ -49,6 +55,10 @@ def load_episodes(db_path: str | Path) -> pd.DataFrame:
         df = pd.read_sql_query(f"SELECT * FROM {TABLE}", con)
     finally:
         con.close()
+    return _checked(df, path)
+
+
+def _checked(df: pd.DataFrame, path: Path) -> pd.DataFrame:
     missing = [c for c in EPISODE_COLUMNS if c not in df.columns]
     if missing:
         raise ArenaError(f"table {TABLE!r} of {str(path)!r} lacks columns {', '.join(missing)}: expected {', '.join(EPISODE_COLUMNS)}")
