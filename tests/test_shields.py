@@ -275,7 +275,8 @@ def test_presets_are_named_versioned_and_checked():
     names = {p.name for p in PRESETS.values()}
     assert {"passthrough", "osrl-paper", "osrl-linear", "osrl-calibrated", "osrl-ensemble",
             "osrl-multistep", "osrl-projected"} <= names
-    assert get_preset("osrl-paper") is get_preset("osrl-paper-v1")
+    assert get_preset("osrl-paper") is get_preset("osrl-paper-v2")  # the latest version
+    assert get_preset("osrl-paper-v1").beta_first is None and get_preset("osrl-paper-v2").beta_first == "init-spread"
     paper = get_preset("osrl-paper")
     assert (paper.model, paper.norm, paper.beta, paper.replace) == ("mlp", "linf", "eps/2", "prediction")
     with pytest.raises(ConfigError, match="Did you mean osrl-paper"):
@@ -292,7 +293,7 @@ def test_make_shield_loads_the_victims_model(tmp_path, monkeypatch, pendulum_mod
     for preset in PRESETS.values():
         if preset.defence != "osrl" or preset.beta == "calibrated":
             continue
-        shield = make_shield(preset.name, "v0")
+        shield = make_shield(preset.id, "v0")
         assert isinstance(shield, OSRLShield) and shield.name == preset.id
         assert shield.dynamics.kind == preset.model and shield.replace == preset.replace
         shield.setup(make_envs_spec())

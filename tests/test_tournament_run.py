@@ -110,3 +110,8 @@ def test_rows_have_every_coordinate_and_export(reference, tmp_path):
         assert out.stat().st_size > 0
     back = pd.read_csv(tmp_path / "rows.csv")
     assert len(back) == len(df)
+    assert "eps_unit" in df.columns and set(df["eps_unit"]) == {"raw"}
+    from osrl_arena.leaderboard.io import load_episodes
+
+    again = load_episodes(tmp_path / "rows.csv")  # the committed results files beside docs/ tables
+    assert sorted(again["return"]) == sorted(load_episodes(ref_db)["return"]) and len(again.columns) == len(df.columns)

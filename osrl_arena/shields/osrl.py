@@ -86,7 +86,9 @@ class OSRLShield(BaseAgent):
         dynamics: the transition model f (any :class:`~osrl_arena.dynamics.models.DynamicsModel`).
         beta: ``"eps/2"`` (paper default: half the spec's per-feature eps), a number, an (N,) array, or
             ``"calibrated"`` (needs ``calibration_victim``; see :func:`osrl_arena.shields.loop.calibrate_beta`).
-        beta_first: the threshold of first-step rows: None (= beta), a number or an (N,) array.
+        beta_first: the threshold of first-step rows: None (= beta), ``"init-spread"`` (per feature the larger of
+            beta and twice the spread ``init_obs_std`` of the data's initial observations: the guess x^_0 errs by
+            the initial-state noise, which beta = eps/2 in the paper's units can be below), a number or an (N,) array.
         norm: ``"linf"`` (default) or ``"l2"``.
         first_step: ``"mean"`` (compare with the data's mean initial observation) or ``"passthrough"``.
         replace: ``"prediction"`` (paper) or ``"projected"`` (onto the eps-box around x~).
@@ -134,7 +136,10 @@ class OSRLShield(BaseAgent):
             raise ConfigError(f"beta must be 'eps/2', 'calibrated', a number or an (N,) array, got {beta!r}")
         if not isinstance(beta, str) and not np.all(np.asarray(beta, dtype=float) >= 0):
             raise ConfigError(f"beta must be >= 0, got {beta}")
-        if beta_first is not None and not np.all(np.asarray(beta_first, dtype=float) >= 0):
+        if isinstance(beta_first, str):
+            if beta_first != "init-spread":
+                raise ConfigError(f"beta_first must be None, 'init-spread', a number or an (N,) array, got {beta_first!r}")
+        elif beta_first is not None and not np.all(np.asarray(beta_first, dtype=float) >= 0):
             raise ConfigError(f"beta_first must be >= 0 or None, got {beta_first}")
         if not 0.0 < target_fpr < 1.0:
             raise ConfigError(f"target_fpr must be in (0, 1), got {target_fpr}")
@@ -188,7 +193,11 @@ class OSRLShield(BaseAgent):
             self.beta = self._threshold("beta", rule, spec)
         if not (isinstance(rule, str) and rule == "calibrated"):
             first = self.beta_first_rule
-            self.beta_first = self.beta if first is None else self._threshold("beta_first", first, spec)
+            if isinstance(first, str):  # "init-spread": beta, or twice the spread of initial states where wider
+                spread = 2.0 * self.dynamics.init_obs_std.double().numpy()
+                self.beta_first = np.maximum(np.broadcast_to(self.beta, (spec.obs_dim,)), spread)
+            else:
+                self.beta_first = self.beta if first is None else self._threshold("beta_first", first, spec)
         # Last: calibration runs its own episodes, which set this shield up with their own spec.
         super().setup(spec)
 

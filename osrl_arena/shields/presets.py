@@ -22,6 +22,12 @@ losses under high attack rates.
 Version History:
 
 * v1 (all): initial versions.
+* ``osrl-paper-v2``: the first observation is compared with the data's mean initial observation at
+  ``beta_first="init-spread"`` (per feature the larger of eps/2 and twice the spread of initial states). v1 used
+  beta = eps/2 there too, which with eps in the paper's units (``eps_unit="scale"``: a few hundredths of a
+  feature's std) fires on the initial-state noise of a clean episode and leaves the victim on a drifting
+  prediction. (Passing x~_0 unchecked instead, as Algorithm 2's "x_0 = initial state" might read, lets an
+  attack on step 0 poison every later prediction.)
 """
 
 from __future__ import annotations
@@ -54,6 +60,7 @@ class ShieldPreset:
         first_step: ``mean`` or ``passthrough`` (see :class:`OSRLShield`).
         replace: ``prediction`` or ``projected``.
         gate: the ensemble gate: None, ``"auto"`` or a number.
+        beta_first: the first step's threshold rule: None (= beta) or ``"init-spread"`` (see :class:`OSRLShield`).
     """
 
     name: str
@@ -66,6 +73,7 @@ class ShieldPreset:
     first_step: str = "mean"
     replace: str = "prediction"
     gate: str | float | None = None
+    beta_first: str | None = None
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[a-z0-9]+(-[a-z0-9]+)*", self.name) or re.search(r"-v\d+$", self.name):
@@ -84,6 +92,8 @@ class ShieldPreset:
             raise ConfigError(f"beta must be >= 0, got {self.beta}")
         if not 0.0 < self.target_fpr < 1.0:
             raise ConfigError(f"target_fpr must be in (0, 1), got {self.target_fpr}")
+        if self.beta_first not in (None, "init-spread"):
+            raise ConfigError(f"beta_first must be None or 'init-spread', got {self.beta_first!r}")
         if self.gate is not None and self.model != "ensemble":
             raise ConfigError(f"gate needs model 'ensemble', got model {self.model!r}")
 
@@ -106,6 +116,7 @@ PRESETS: dict[str, ShieldPreset] = {
     for p in (
         ShieldPreset("passthrough", defence="passthrough"),
         ShieldPreset("osrl-paper"),
+        ShieldPreset("osrl-paper", version=2, beta_first="init-spread"),
         ShieldPreset("osrl-linear", model="linear"),
         ShieldPreset("osrl-calibrated", beta="calibrated"),
         ShieldPreset("osrl-ensemble", model="ensemble", gate="auto"),
@@ -143,7 +154,7 @@ def make_shield(preset_name: str, victim_name: str, *, directory: str | Path | N
     stem = artifact_stem(victim_name, preset.model, directory if directory is not None else policies_dir())
     model, card = load_dynamics(stem)
     beta: Any = preset.beta
-    beta_first = None
+    beta_first: Any = preset.beta_first
     if beta == "calibrated":
         entry = (card.get("calibration") or {}).get(preset.calibration_key)
         if entry is None:
