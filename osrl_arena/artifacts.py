@@ -7,7 +7,7 @@ import os
 import platform
 from importlib import metadata
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 #: Packages whose versions a card or a result row records.
 RECORDED_PACKAGES = ("osrl_arena", "torch", "stable_baselines3", "gymnasium", "pettingzoo", "mujoco", "numpy")
@@ -28,6 +28,32 @@ def package_versions(packages: Iterable[str] = RECORDED_PACKAGES) -> dict[str, s
         except metadata.PackageNotFoundError:
             out[dist] = "not installed"
     return out
+
+
+def load_tensors(blob: bytes, what: str, remedy: str) -> Any:
+    """``torch.load`` of ``blob`` with ``weights_only=True`` (tensors and plain containers only: never runs pickled
+    code), or :class:`~osrl_arena.errors.ArtifactError` in one line naming ``what`` and ending in ``remedy``."""
+    import io
+    import pickle
+
+    import torch
+
+    from osrl_arena.errors import ArtifactError
+
+    try:
+        return torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        # weights_only=True refuses any object but tensors and plain containers: loading it would run code.
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ArtifactError(
+            f"{what} holds objects other than tensors, which would need unpickling to load (refused: {first}); {remedy}"
+        ) from err
+    except Exception as err:  # torch raises RuntimeError, EOFError, ... on malformed input
+        first = str(err).splitlines()[0] if str(err) else "no detail"
+        raise ArtifactError(
+            f"{what} ({len(blob)} bytes) is not a readable torch file ({type(err).__name__}: {first}); it is "
+            f"truncated or corrupt: {remedy}"
+        ) from err
 
 
 def write_atomically(files: Iterable[tuple[Path, bytes]]) -> None:

@@ -34,10 +34,8 @@ iterations, ``sarsa_action_ratio``), ``sarsa`` (file, sha256, training settings)
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
-import pickle
 import re
 import shutil
 from pathlib import Path
@@ -47,7 +45,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from osrl_arena.artifacts import package_versions, policies_dir, write_atomically
+from osrl_arena.artifacts import load_tensors, package_versions, policies_dir, write_atomically
 from osrl_arena.errors import ArtifactError
 
 KINDS = {"vanilla": "ddpg", "sa-ddpg-convex": "sa-ddpg", "sa-ddpg-sgld": "sa-ddpg"}
@@ -67,18 +65,7 @@ _SARSA_NAME = re.compile(r"model_sarsa_(?P<start>[^_]+)_(?P<end>[^_]+)_(?P<steps
 def read_state_dict(raw: bytes, path: Path, what: str = "agent", critic_only: bool = False) -> dict[str, torch.Tensor]:
     """The DeepRL state dict in ``raw``, checked to be exactly an SA_DDPG actor + critic (module docstring), or
     with ``critic_only`` either that or a critic alone (``fc_critic.{0,2,4}``: a critic trained by train-sarsa)."""
-    try:
-        state = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        raise ArtifactError(
-            f"{path}: holds objects other than tensors, which would need unpickling to load (refused: "
-            f"{str(err).splitlines()[0]}); expected SA_DDPG's plain state dict"
-        ) from err
-    except Exception as err:  # torch raises RuntimeError, EOFError, ... on malformed input
-        raise ArtifactError(
-            f"{path} ({len(raw)} bytes) is not a readable torch file ({type(err).__name__}: "
-            f"{str(err).splitlines()[0] if str(err) else 'no detail'}); it is truncated or corrupt: copy it again"
-        ) from err
+    state = load_tensors(raw, str(path), "expected SA_DDPG's plain state dict: copy it again")
     expected = {f"{net}.{i}.{p}" for net in ("fc_action", "fc_critic") for i in _LAYERS for p in ("weight", "bias")}
     alone = {k for k in expected if k.startswith("fc_critic")}
     if critic_only and isinstance(state, Mapping) and set(state) == alone:

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from osrl_arena.artifacts import package_versions, write_atomically
+from osrl_arena.artifacts import load_tensors, package_versions, write_atomically
 from osrl_arena.errors import ArenaError
 
 
@@ -158,10 +158,7 @@ def _save_tensors(obj: Any) -> bytes:
 
 
 def _load_tensors(path: Path) -> Any:
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise ArenaError(f"{path}: not a readable tensors-only checkpoint ({type(err).__name__}); delete the run's checkpoint/ to restart") from err
+    return load_tensors(path.read_bytes(), str(path), "delete the run's checkpoint/ folder to restart the run")
 
 
 def train_sarsa(cfg: SarsaConfig, run_dir: Path, victim: Any = None, log: Any = print) -> Path:

@@ -61,7 +61,6 @@ import io
 import json
 import math
 import os
-import pickle
 import re
 import tempfile
 import zipfile
@@ -76,7 +75,7 @@ import torch
 from torch import nn
 
 from osrl_arena.agents import ArenaSpec, BaseAgent
-from osrl_arena.artifacts import package_versions, policies_dir, write_atomically
+from osrl_arena.artifacts import load_tensors, package_versions, policies_dir, write_atomically
 from osrl_arena.errors import ArtifactError
 
 VICTIM_CARD_PACKAGES = ("torch", "stable_baselines3", "gymnasium", "mujoco", "numpy")
@@ -193,19 +192,7 @@ class _Artifact:
 
 
 def _torch_load_tensors(blob: bytes, what: str, path: Path) -> Any:
-    try:
-        return torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        # weights_only=True refuses any object but tensors and plain containers: loading it would run code.
-        raise ArtifactError(
-            f"{path}: {what} holds objects other than tensors, which would need unpickling to load "
-            f"(refused: {str(err).splitlines()[0]}); re-save the model with stable-baselines3's model.save"
-        ) from err
-    except Exception as err:  # torch raises RuntimeError, EOFError, ... on malformed input
-        raise ArtifactError(
-            f"{path}: {what} is not a readable torch file ({type(err).__name__}: {str(err).splitlines()[0]}); "
-            "the artifact is corrupt or truncated: copy it again"
-        ) from err
+    return load_tensors(blob, f"{path}: {what}", "re-save the model with stable-baselines3's model.save, or copy it again")
 
 
 def _read_artifact(path: Path, raw: bytes | None = None) -> _Artifact:
