@@ -152,7 +152,8 @@ def _detection(model: DynamicsModel, victim: Any, task: str, cfg: TrainDynamicsC
     out: dict[str, Any] = {}
     for attack_name, attacker in detection_attackers(victim).items():
         table: dict[str, Any] = {}
-        for rule, beta, beta_first in (("eps/2", "eps/2", None), ("calibrated", beta_cal, beta_first_cal)):
+        # eps/2 as the osrl-paper preset (v2: the first step at beta_first "init-spread"); calibrated as stored.
+        for rule, beta, beta_first in (("eps/2", "eps/2", "init-spread"), ("calibrated", beta_cal, beta_first_cal)):
             shield = OSRLShield(model, beta, "linf", beta_first=beta_first, task=task)
             table[rule] = [
                 detection_rates(shield, victim, task, attacker, eps, episodes=cfg.detection_episodes,
