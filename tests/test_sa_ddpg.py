@@ -318,3 +318,10 @@ def test_train_sarsa_resumes_to_the_same_critic_and_ships(tmp_path: Path, monkey
     sarsa.ship_sarsa(tmp_path / "whole", copy)
     critic = load_sarsa_critic(load_victim(pol / "v.model"))
     assert critic(torch.zeros(2, 4), torch.zeros(2, 1)).shape == (2, 1)
+
+
+def test_play_takes_the_scale_unit(capsys):
+    assert main(["play", "--victim", "zhang2020-ddpg-invertedpendulum", "--attacker", "rs", "--eps", "0.3",
+                 "--eps-unit", "scale", "--max-steps", "5"]) == 0
+    assert "eps=0.3 (scale units)" in capsys.readouterr().out
+    _one_line_exit_2(capsys, ["play", "--victim", "ddpg-invertedpendulum", "--eps-unit", "scale"], "obs_scale")

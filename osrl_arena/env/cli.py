@@ -36,7 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="shipped victim name, SB3 zip path, or random-<task> / constant-<task>")
     parser.add_argument("--attacker", default="none", help=f"attacker name (default: none): {', '.join(ATTACKER_NAMES)}")
     parser.add_argument("--shield", default="passthrough", help="shield preset, e.g. passthrough, osrl-paper (default: passthrough)")
-    parser.add_argument("--eps", type=float, default=None, help="L-inf budget in raw units (default: the task's middle paper eps)")
+    parser.add_argument("--eps", type=float, default=None, help="L-inf budget in --eps-unit units (default: the task's middle paper eps)")
+    parser.add_argument("--eps-unit", choices=["raw", "scale"], default="raw",
+                        help="raw, or scale: eps x the victim card's per-feature obs_scale (SA_DDPG's state_std; default: raw)")
     parser.add_argument("--attack-rate", type=float, default=1.0, help="rho, the fraction of attackable steps (default: 1)")
     parser.add_argument("--schedule", default="bernoulli", help=f"attack schedule: {', '.join(SCHEDULES)} (default: bernoulli)")
     parser.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
@@ -76,6 +78,7 @@ def format_record(record: Any, victim: str, attacker: str, shield: str, eps: Any
 
 
 def run(args: argparse.Namespace) -> int:
+    from osrl_arena.env.tasks import get_task
     from osrl_arena.errors import ArenaError
 
     if args.max_steps is not None and args.max_steps < 1:
@@ -89,6 +92,11 @@ def run(args: argparse.Namespace) -> int:
         video.check_video_path(args.video)
         video.prepare_offscreen_gl()  # before anything imports mujoco (loading the victim makes its task)
     victim, task, victim_name = resolve(args)
+    if args.eps_unit == "scale":
+        scale = (getattr(victim, "card", None) or {}).get("obs_scale")
+        if scale is None:
+            raise ArenaError(f"--eps-unit scale needs the victim's per-feature obs_scale, but {victim_name}'s card has none; use --eps-unit raw")
+        env_kwargs.update(eps_unit="scale", obs_scale=scale)
     if args.video is not None:
         arena = video.make_render_arena(task=task, **env_kwargs)
     else:
@@ -100,6 +108,8 @@ def run(args: argparse.Namespace) -> int:
         eps = arena.spec.eps
         names = dict(victim=victim_name, attacker=args.attacker, shield=getattr(shield, "name", args.shield),
                      eps=f"{eps[0]:g}" if np.all(eps == eps[0]) else ",".join(f"{e:g}" for e in eps))
+        if args.eps_unit != "raw":
+            names["eps"] = f"{args.eps if args.eps is not None else get_task(task).middle_eps:g} ({args.eps_unit} units)"
         if args.video is not None:
             from osrl_arena.env.video import record_match
 
