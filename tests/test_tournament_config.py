@@ -98,3 +98,13 @@ def test_presets_parse():
     for preset in ("quick", "paper"):
         t = load(preset=preset, check_artifacts=False)
         assert t.cells
+
+
+def test_eps_unit_is_a_coordinate_and_needs_the_victims_scale():
+    t = parse(_with(victims=["zhang2020-ddpg-invertedpendulum"], eps_unit="scale"))
+    assert {c.eps_unit for c in t.cells} == {"scale"} and all("unit=scale" in c.key for c in t.cells)
+    assert {c.eps_unit for c in parse(GOOD).cells} == {"raw"}
+    with pytest.raises(ConfigError, match=r"block\[0\].victims: eps_unit 'scale' needs .* obs_scale"):
+        parse(_with(eps_unit="scale"))
+    with pytest.raises(ConfigError, match=r"block\[0\].eps_unit: expected one of raw, scale"):
+        parse(_with(eps_unit="std"))
