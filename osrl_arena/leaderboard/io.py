@@ -23,7 +23,7 @@ def load_episodes(db_path: str | Path) -> pd.DataFrame:
     Args:
         db_path: a SQLite file with a table ``episodes`` holding the columns of
             :data:`osrl_arena.leaderboard.metrics.EPISODE_COLUMNS` (more are kept), or a ``.csv`` export of one
-            (``osrl-arena export --out rows.csv``: the results files committed beside the tables in ``docs/``).
+            (``osrl-arena export --out rows.csv`` or ``rows.csv.gz``: the results files committed in ``docs/data/``).
 
     Returns:
         DataFrame, one row per episode.
@@ -35,7 +35,7 @@ def load_episodes(db_path: str | Path) -> pd.DataFrame:
     path = Path(db_path)
     if not path.is_file():
         raise ArenaError(f"results store {str(path)!r} not found: expected a SQLite file; pass the tournament's --db path")
-    if path.suffix.lower() == ".csv":
+    if path.name.lower().endswith((".csv", ".csv.gz")):
         try:
             return _checked(pd.read_csv(path), path)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:

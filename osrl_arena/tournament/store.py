@@ -130,9 +130,9 @@ def export(db: str | Path, out: str | Path) -> Path:
     if not Path(db).exists():
         raise ArenaError(f"--db {db} does not exist; run a tournament first")
     df = Store(db).episodes()
-    suffix = out.suffix.lower()
+    suffix = ".csv" if out.name.lower().endswith(".csv.gz") else out.suffix.lower()
     out.parent.mkdir(parents=True, exist_ok=True)
-    if suffix == ".csv":
+    if suffix == ".csv":  # .csv.gz: gzip-compressed (pandas infers it from the name)
         df.to_csv(out, index=False)
     elif suffix == ".parquet":
         try:
@@ -142,5 +142,5 @@ def export(db: str | Path, out: str | Path) -> Path:
     elif suffix == ".json":
         df.to_json(out, orient="records", indent=1)
     else:
-        raise ArenaError(f"--out {out}: expected a .csv, .parquet or .json file name")
+        raise ArenaError(f"--out {out}: expected a .csv, .csv.gz, .parquet or .json file name")
     return out
