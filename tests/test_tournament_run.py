@@ -115,3 +115,24 @@ def test_rows_have_every_coordinate_and_export(reference, tmp_path):
 
     again = load_episodes(tmp_path / "rows.csv")  # the committed results files beside docs/ tables
     assert sorted(again["return"]) == sorted(load_episodes(ref_db)["return"]) and len(again.columns) == len(df.columns)
+
+
+def test_a_changed_seed_or_victim_never_reuses_the_old_rows(reference, tmp_path):
+    """Re-running under the same name with another seed, or after the victim's file changed, stops in one line."""
+    import dataclasses
+    import shutil
+
+    from osrl_arena.errors import ArenaError
+
+    ref_db, t = reference
+    db = tmp_path / "copy.db"
+    shutil.copyfile(ref_db, db)
+    assert run_tournament(t, str(db), workers=1, progress=False)["cells_played"] == 0  # same config: all there
+    with pytest.raises(ArenaError, match="other seeds .* seed 700000, the config's is 800000"):
+        run_tournament(dataclasses.replace(t, seed=8), str(db), workers=1, progress=False)
+    con = __import__("sqlite3").connect(db)
+    con.execute("UPDATE episodes SET victim_sha256 = 'f00d' WHERE episode = 0")
+    con.commit()
+    con.close()
+    with pytest.raises(ArenaError, match="were played by victim ddpg-invertedpendulum with sha256 f00d"):
+        run_tournament(t, str(db), workers=1, progress=False)

@@ -18,6 +18,7 @@ from functools import lru_cache
 from typing import Any, Callable, Iterable
 
 from osrl_arena.env.arena import ArenaEnv
+from osrl_arena.errors import ArenaError
 from osrl_arena.tournament.config import Cell, Tournament
 from osrl_arena.tournament.engine import play_batch
 from osrl_arena.tournament.store import Store
@@ -120,18 +121,46 @@ def _worker_init() -> None:
 
 
 def pending_jobs(t: Tournament, store: Store) -> list[tuple[str, Cell, list[int], list[int]]]:
-    """The (tournament, cell, episode indices, seeds) still to play, longest-running cells first."""
+    """The (tournament, cell, episode indices, seeds) still to play, longest-running cells first.
+
+    Raises:
+        ArenaError: the store holds episodes of this tournament's cells with other seeds (the config's ``seed``
+            changed) or made by other artifacts (a victim or dynamics model was replaced): their rows answer
+            another question, and playing over them would mix the two.
+    """
     done = store.done_episodes(t.name)
     seeds = t.episode_seeds()
     jobs = []
     for cell in t.cells:
         coords = (cell.task, cell.victim, cell.attacker, cell.shield, cell.eps, cell.attack_rate, cell.schedule,
                   cell.max_episode_steps, cell.burst_length, cell.eps_unit)
-        have = done.get(coords, set())
+        have = done.get(coords, {})
+        stale = [i for i, (seed, _, _) in have.items() if i < len(seeds) and seed != seeds[i]]
+        if stale:
+            i = stale[0]
+            raise ArenaError(
+                f"the store already holds {len(stale)} episodes of cell {cell.key} of tournament {t.name!r} played with "
+                f"other seeds (episode {i}: seed {have[i][0]}, the config's is {seeds[i]}); give the tournament a new "
+                "name or a new --db"
+            )
+        if have:
+            _check_artifacts(t.name, cell, {v[1:] for v in have.values()})
         missing = [i for i in range(t.episodes) if i not in have]
         if missing:
             jobs.append((t.name, cell, missing, [seeds[i] for i in missing]))
     return jobs
+
+
+def _check_artifacts(name: str, cell: Cell, stored: set[tuple[str, str]]) -> None:
+    """Refuse to resume a cell whose stored rows were made by another victim or dynamics model (sha256)."""
+    victim_sha = str(getattr(_victim(cell.victim), "sha256", ""))
+    bad = {v for v, _ in stored if v and v != victim_sha}
+    if bad:
+        raise ArenaError(
+            f"the store's episodes of cell {cell.key} of tournament {name!r} were played by victim {cell.victim} with "
+            f"sha256 {sorted(bad)[0][:12]}..., but policies/ now holds {victim_sha[:12]}...; give the tournament a new "
+            "name or a new --db"
+        )
 
 
 def run_tournament(
@@ -147,7 +176,11 @@ def run_tournament(
     if backend not in BACKENDS:
         raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     store = Store(db)
-    jobs = pending_jobs(t, store)
+    try:
+        jobs = pending_jobs(t, store)
+    except BaseException:
+        store.close()
+        raise
     total_cells = len(t.cells)
     summary = {"cells": total_cells, "cells_played": 0, "cells_skipped": total_cells - len(jobs), "episodes": 0}
     if not jobs:

@@ -77,17 +77,16 @@ class Store:
         except sqlite3.DatabaseError as err:
             raise ArenaError(f"--db {self.path} is not an SQLite results store ({err}); pick another path") from err
 
-    def done_episodes(self, tournament: str) -> dict[tuple, set[int]]:
-        """(cell coordinates) -> episode indices already stored for ``tournament``."""
+    def done_episodes(self, tournament: str) -> dict[tuple, dict[int, tuple[int, str, str]]]:
+        """(cell coordinates) -> {episode index: (seed, victim sha256, shield sha256)} stored for ``tournament``."""
         rows = self.conn.execute(
             "SELECT task, victim, attacker, shield, eps, attack_rate, schedule, max_episode_steps, burst_length, eps_unit, "
-            "episode "
-            "FROM episodes WHERE tournament = ?",
+            "episode, seed, victim_sha256, shield_sha256 FROM episodes WHERE tournament = ?",
             (tournament,),
         ).fetchall()
-        done: dict[tuple, set[int]] = {}
-        for *coords, episode in rows:
-            done.setdefault(tuple(coords), set()).add(int(episode))
+        done: dict[tuple, dict[int, tuple[int, str, str]]] = {}
+        for *coords, episode, seed, victim_sha, shield_sha in rows:
+            done.setdefault(tuple(coords), {})[int(episode)] = (int(seed), str(victim_sha or ""), str(shield_sha or ""))
         return done
 
     def write_cell(self, rows: Iterable[dict[str, Any]], tournament: str, cell_key: str, wall_s: float, backend: str) -> int:
