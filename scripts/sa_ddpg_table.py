@@ -67,7 +67,9 @@ def table(df: pd.DataFrame) -> str:
             worst = min(have, key=lambda a: have[a].mean()) if have else None
             pub_clean, pub_worst = PUBLISHED[short][list(KINDS).index(prefix)]
             cells = [(_cell(per[a]) if len(per[a]) else "—") for a in ATTACKS]
-            strongest = f"**{_fmt(have[worst].mean())}** ({ATTACKS[worst]}) ({pub_worst:g})" if worst else "—"
+            means = [x.mean() for x in have.values()]
+            which = "all equal" if means and max(means) == min(means) else (ATTACKS[worst] if worst else "")
+            strongest = f"**{_fmt(have[worst].mean())}** ({which}) ({pub_worst:g})" if worst else "—"
             lines.append(
                 f"| {task} | {label} | {_cell(clean) if len(clean) else '—'} ({pub_clean:g}) | "
                 + " | ".join(cells) + f" | {strongest} |"
