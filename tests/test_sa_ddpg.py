@@ -23,8 +23,6 @@ from osrl_arena.shields import OSRLShield
 from osrl_arena.victims import load_victim
 from osrl_arena.victims.deeprl import import_victim, load_sarsa_critic
 
-RELEASE = Path(__file__).resolve().parents[2] / "shared" / "external" / "SA_DDPG"
-
 
 def _fake_agent(path: Path, n: int, m: int, seed: int = 0) -> Path:
     """A DeepRL state dict of SA_DDPG's layout with small random layers (8, 6)."""

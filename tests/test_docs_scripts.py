@@ -1,0 +1,55 @@
+"""Smoke tests of the scripts behind docs/: each runs on committed data and gives what it promises."""
+
+from __future__ import annotations
+
+import json
+import math
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+RELEASE = REPO.parent / "shared" / "external" / "SA_DDPG"
+
+
+def _run(script: str, argv: list[str]) -> int:
+    old = sys.argv
+    sys.argv = [script, *argv]
+    try:
+        return runpy.run_path(str(REPO / "scripts" / script), run_name="not_main")["main"](argv)
+    finally:
+        sys.argv = old
+
+
+def test_sa_ddpg_table_regenerates_the_committed_table(tmp_path: Path):
+    out = tmp_path / "t.md"
+    assert _run("sa_ddpg_table.py", ["--db", str(REPO / "docs" / "data" / "sa_ddpg_table.csv.gz"), "--out", str(out)]) == 0
+    assert out.read_text() == (REPO / "docs" / "sa_ddpg_table.md").read_text()
+
+
+def test_sa_ddpg_table_refuses_a_missing_store(tmp_path: Path, capsys):
+    assert _run("sa_ddpg_table.py", ["--db", str(tmp_path / "none.db")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_dynamics_table_lists_every_card(tmp_path: Path):
+    out = tmp_path / "d.md"
+    assert _run("dynamics_table.py", ["--out", str(out)]) == 0
+    text = out.read_text()
+    for card in (REPO / "policies").glob("dyn-*.json"):
+        assert f"`{card.stem}`" in text
+
+
+@pytest.mark.skipif(not RELEASE.is_dir(), reason="the SA_DDPG release is not beside the repo")
+def test_import_sa_ddpg_imports_a_released_agent(tmp_path: Path, monkeypatch):
+    monkeypatch.setenv("OSRL_ARENA_POLICIES", str(tmp_path))
+    argv = [str(RELEASE), "--only", "invertedpendulum", "--kinds", "vanilla-ddpg", "--episodes", "1"]
+    assert _run("import_sa_ddpg.py", argv) == 0
+    card = json.loads((tmp_path / "zhang2020-ddpg-invertedpendulum.json").read_text())
+    shipped = json.loads((REPO / "policies" / "zhang2020-ddpg-invertedpendulum.json").read_text())
+    assert card["sha256"] == shipped["sha256"] and card["origin"] == shipped["origin"]
+    # a live rollout against the card's (recorded on another machine, perhaps): within a stated tolerance
+    assert math.isclose(card["natural_return"]["returns"][0], shipped["natural_return"]["returns"][0], rel_tol=1e-6)
+    assert (tmp_path / "LICENSE-SA_DDPG").read_text() == (REPO / "policies" / "LICENSE-SA_DDPG").read_text()
