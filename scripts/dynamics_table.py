@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="write the table here (default: print)")
     args = parser.parse_args(argv)
     head = ("Held-out errors of the shipped dynamics models (test split: 10% of 100 victim + 100 random episodes), "
-            f"from their cards; `python scripts/dynamics_table.py --out docs/dynamics.md`.\n\n")
+            "from their cards; `python scripts/dynamics_table.py --out docs/dynamics.md`.\n\n")
     text = head + "\n".join(rows(args.policies)) + "\n"
     if args.out:
         args.out.write_text(text)
