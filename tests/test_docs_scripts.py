@@ -53,3 +53,12 @@ def test_import_sa_ddpg_imports_a_released_agent(tmp_path: Path, monkeypatch):
     # a live rollout against the card's (recorded on another machine, perhaps): within a stated tolerance
     assert math.isclose(card["natural_return"]["returns"][0], shipped["natural_return"]["returns"][0], rel_tol=1e-6)
     assert (tmp_path / "LICENSE-SA_DDPG").read_text() == (REPO / "policies" / "LICENSE-SA_DDPG").read_text()
+
+
+def test_table1_and_its_claims_regenerate_from_the_committed_rows(tmp_path: Path):
+    table, claims = tmp_path / "t1.md", tmp_path / "c.txt"
+    argv = ["--db", str(REPO / "docs" / "data" / "paper.csv.gz"), "--extra", "--ci", "--out", str(table),
+            "--claims", str(claims)]
+    assert _run("reproduce_paper.py", argv) == 0
+    assert table.read_text() == (REPO / "docs" / "table1.md").read_text()
+    assert claims.read_text() == (REPO / "docs" / "table1_claims.txt").read_text()

@@ -382,7 +382,7 @@ def markdown_table(
 
 #: Tolerances of :func:`check_claims`, stated with each verdict.
 FLAT_TOL = 0.10  # C1: OSRL's means across eps differ by at most 10% of the clean DDPG return
-COLLAPSE = 0.5  # C2: "collapses" = below half of the clean DDPG return
+COLLAPSE = 0.5  # C2: "collapses" = loses at least half of |clean DDPG return|
 
 
 def check_claims(df: pd.DataFrame, attacker: str = "fgsm-critic", schedule: str | None = "bernoulli") -> list[str]:
@@ -390,7 +390,7 @@ def check_claims(df: pd.DataFrame, attacker: str = "fgsm-critic", schedule: str 
 
     * C1: OSRL's return is flat across eps at a fixed attack rate (25/50/75%): max - min of its means over the
       three eps at most :data:`FLAT_TOL` x the clean DDPG return.
-    * C2: DDPG collapses at the largest eps: below :data:`COLLAPSE` x its clean return at every rate >= 25%.
+    * C2: DDPG collapses at the largest eps: at every rate >= 25% it loses at least :data:`COLLAPSE` x |clean return|.
     * C3: OSRL beats DDPG and SA-DDPG at the largest eps for rates <= 75%: its 95% CI above both baselines'.
     * C4: OSRL is weak at high rates of the smallest eps: at 100% its mean is below DDPG's.
     """
@@ -439,9 +439,10 @@ def _c1(get, eps, scale):
 def _c2(get, large, clean):
     m = {r: get(large, r, "DDPG") for r in ATTACK_RATES[1:]}
     m = {r: v for r, v in m.items() if v == v}
-    ok = all(v < COLLAPSE * clean for v in m.values()) if m and clean == clean else None
+    threshold = clean - COLLAPSE * abs(clean)  # half of the clean return lost (for negative returns too)
+    ok = all(v < threshold for v in m.values()) if m and clean == clean else None
     text = ", ".join(f"{_rate_label(r)} {v:.1f}" for r, v in m.items())
-    return _verdict(ok), f"eps {_num(large)}: {text}; clean {clean:.1f}, threshold {COLLAPSE:g} x clean"
+    return _verdict(ok), f"eps {_num(large)}: {text}; clean {clean:.1f}, threshold {threshold:.1f} (clean - {COLLAPSE:g} x |clean|)"
 
 
 def _c3(get, large):
