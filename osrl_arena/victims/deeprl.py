@@ -285,7 +285,7 @@ def import_victim(
         the card's path.
     """
     from osrl_arena.env.tasks import get_task
-    from osrl_arena.victims.sb3 import _task_spaces, natural_returns
+    from osrl_arena.victims.sb3 import _task_spaces, natural_return_entry, natural_returns
 
     if not _NAME_RE.match(name):
         raise ArtifactError(f"name must match {_NAME_RE.pattern} (e.g. zhang2020-ddpg-hopper), got {name!r}")
@@ -349,13 +349,7 @@ def import_victim(
             "eps_unit": "scale",
         },
         "sarsa": sarsa_entry,
-        "natural_return": {
-            "mean": float(returns.mean()),
-            "std": float(returns.std()),
-            "episodes": int(episodes),
-            "seeds": list(range(episodes)),
-            "returns": [float(r) for r in returns],
-        },
+        "natural_return": natural_return_entry(returns),
         "obs_shape": list(obs_shape),
         "action_shape": list(act_shape),
         "action_low": [float(x) for x in low],

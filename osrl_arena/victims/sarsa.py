@@ -127,8 +127,8 @@ def collect(victim: Any, task: str, cfg: SarsaConfig, n_envs: int = 8) -> dict[s
     kwargs = {"max_episode_steps": cfg.max_episode_steps} if cfg.max_episode_steps else {}
     envs = [gym.make(task, **kwargs) for _ in range(n_envs)]
     rng = np.random.default_rng([cfg.seed, 0x5A25A])
-    seeds = iter(int(s) for s in np.random.SeedSequence([cfg.seed, 0xE9]).generate_state(10**6 // 8 + n_envs))
-    obs = np.stack([env.reset(seed=next(seeds))[0] for env in envs]).astype(np.float64)
+    reset_seeds = np.random.default_rng([cfg.seed, 0xE9])  # one stream of episode seeds, all from cfg.seed
+    obs = np.stack([env.reset(seed=int(reset_seeds.integers(2**31)))[0] for env in envs]).astype(np.float64)
     low, high = envs[0].action_space.low, envs[0].action_space.high
     noise = _OU((n_envs, low.shape[0]), cfg.noise_sigma, rng)
     out: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "next_obs", "done")}
@@ -141,7 +141,7 @@ def collect(victim: Any, task: str, cfg: SarsaConfig, n_envs: int = 8) -> dict[s
                 for k, v in zip(out, (obs[i].copy(), act[i], float(r), np.asarray(x, dtype=np.float64), float(term))):
                     out[k].append(v)
                 if term or trunc:
-                    x, _ = env.reset(seed=next(seeds))
+                    x, _ = env.reset(seed=int(reset_seeds.integers(2**31)))
                     ended[i] = True
                 obs[i] = x
             noise.reset(ended)

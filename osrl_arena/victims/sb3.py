@@ -1051,13 +1051,7 @@ def ship_victim(
             "seed": int(seed),
             "wall_time_s": float(wall_time_s),
             "command": command,
-            "natural_return": {
-                "mean": float(returns.mean()),
-                "std": float(returns.std()),
-                "episodes": int(episodes),
-                "seeds": list(range(episodes)),
-                "returns": [float(r) for r in returns],
-            },
+            "natural_return": natural_return_entry(returns),
             "obs_shape": list(spaces.obs_shape),
             "action_shape": list(spaces.act_shape),
             "action_low": [float(x) for x in victim.act_low],
@@ -1073,6 +1067,17 @@ def ship_victim(
     text = json.dumps(card, indent=1, allow_nan=False) + "\n"
     write_atomically(((zip_out, slim), (card_out, text.encode())))
     return card_out
+
+
+def natural_return_entry(returns: np.ndarray, seed: int = 0) -> dict[str, Any]:
+    """A card's ``natural_return``: mean, std and every return of episodes seeded ``seed, seed + 1, ...``."""
+    return {
+        "mean": float(returns.mean()),
+        "std": float(returns.std()),
+        "episodes": int(len(returns)),
+        "seeds": list(range(seed, seed + len(returns))),
+        "returns": [float(r) for r in returns],
+    }
 
 
 def card_matches(card: Mapping[str, Any], returns: np.ndarray, seed: int = 0, rel_tol: float = 1e-6,
