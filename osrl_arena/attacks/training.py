@@ -9,17 +9,21 @@ the attacker trains with stable-baselines3's PPO as on any Gymnasium env.
 A run lives in one folder (the layout of :mod:`osrl_arena.victims.training`)::
 
     RUN/config.json                 the AttackerTrainConfig (task and eps resolved)
-    RUN/checkpoint/model.zip        the PPO model, optimiser included (not committed: made again by resuming)
-    RUN/checkpoint/meta.json        timesteps, accumulated wall seconds, best evaluation so far
-    RUN/checkpoint/obs_norm.json    VecNormalize statistics, with ``normalize`` only (plain JSON, no pickle)
+    RUN/checkpoint/state-STEPS.pt   PPO's policy, Adam state and counters: tensors only (not committed)
+    RUN/checkpoint/meta.json        written last: format, timesteps, accumulated wall seconds, best evaluation
+                                    so far and, with ``normalize``, the VecNormalize statistics (plain JSON)
     RUN/best/model.zip              the model with the lowest periodic victim return so far (+ score.json)
     RUN/final.zip, RUN/final.json   the model at the end of training
     RUN/progress.csv                one line per evaluation: timesteps, wall s, mean and std victim return
     RUN/tb/                         TensorBoard logs
 
-Running the same command again resumes from ``RUN/checkpoint`` (PPO keeps no replay buffer, so nothing is
-lost but the rollout in progress). Checkpoints and evaluations happen between rollouts, where the model
-has trained on every step it counts.
+Running the same command again resumes from ``RUN/checkpoint`` through :mod:`osrl_arena.checkpoints`: a fresh
+PPO is built from the run's config and the tensors are loaded into it (``torch.load(weights_only=True)``):
+nothing is unpickled. PPO keeps no replay buffer, so nothing is lost but the rollout in progress: the resumed
+run starts fresh episodes, seeded from ``seed + timesteps``, so it is deterministic but not bit-identical to an
+uninterrupted run. A checkpoint of the older pickle-based format (``model.zip``, resumed with SB3's ``load``)
+is refused in one line: use a new ``--run`` folder, or delete ``RUN/checkpoint`` to train again from step 0.
+Checkpoints and evaluations happen between rollouts, where the model has trained on every step it counts.
 
 With ``normalize`` the observations go through VecNormalize; its statistics are baked into the shipped
 card (``obs_mean``, ``obs_var``, ...), which the safe loader applies, so the shipped attacker needs nothing
@@ -342,18 +346,18 @@ def _progress_callback(cfg: AttackerTrainConfig, run: Path, meta: dict[str, Any]
             )
 
         def save_checkpoint(self) -> None:
-            self.last_ck = self.model.num_timesteps
+            from osrl_arena import checkpoints
+
+            t = self.last_ck = self.model.num_timesteps
             ck = run / "checkpoint"
             ck.mkdir(parents=True, exist_ok=True)
             # Temporary names, then renames: a kill mid-save leaves the previous checkpoint whole. The
-            # meta file goes last: it names the step the model and statistics belong to.
-            self.model.save(ck / "model.tmp.zip")
-            stats = norm_of()
-            if stats is not None:
-                _write_json(ck / "obs_norm.json", stats)
-            os.replace(ck / "model.tmp.zip", ck / "model.zip")
+            # meta file goes last: it names the step the state belongs to and holds the statistics.
+            checkpoints.save_state(self.model, checkpoints.state_path(ck, t))
             best = self.best if np.isfinite(self.best) else None
-            _write_json(ck / "meta.json", {"timesteps": self.model.num_timesteps, "wall_s": self.wall(), "best": best})
+            _write_json(ck / "meta.json", {"format": checkpoints.FORMAT, "timesteps": t, "wall_s": self.wall(),
+                                           "best": best, "obs_norm": norm_of()})
+            checkpoints.remove_other_steps(ck, t)
 
     return _Progress()
 
@@ -395,33 +399,38 @@ def _check_same_run(run: Path, cfg: AttackerTrainConfig) -> None:
 def train_attacker(cfg: AttackerTrainConfig, run: Path) -> Path:
     """Train (or resume) an attacker in folder ``run``; return the path of the final model."""
     import torch
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
+
+    from osrl_arena import checkpoints
 
     cfg = resolve_config(cfg)
     torch.set_num_threads(cfg.torch_threads)
     run.mkdir(parents=True, exist_ok=True)
     _check_same_run(run, cfg)
+    ck = run / "checkpoint"
+    remedy = f"use a new --run folder, or delete {ck} to train this run again from step 0"
+    # ArtifactError for an old pickle-based checkpoint, before anything is written to the run.
+    found = checkpoints.find_checkpoint(ck, remedy)
     _write_json(run / "config.json", asdict(cfg))
     venv = make_vec_env(cfg)
     if cfg.normalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=cfg.gamma)
-    ck = run / "checkpoint"
-    meta: dict[str, Any] = {}
+    meta: dict[str, Any] = found or {}
     try:
-        if (ck / "model.zip").exists() and (ck / "meta.json").exists():
-            meta = json.loads((ck / "meta.json").read_text())
+        model = _ppo(cfg, venv, str(run / "tb"))
+        if found is not None:
             if cfg.normalize:
-                _load_norm_stats(venv, json.loads((ck / "obs_norm.json").read_text()))
-            # Our own checkpoint, written below: SB3's pickle-based load is acceptable here (untrusted
-            # artifacts go through osrl_arena.victims.load_victim, which never unpickles).
-            model = PPO.load(ck / "model.zip", env=venv, device="cpu")
-            model.tensorboard_log = str(run / "tb")
+                if not isinstance(meta.get("obs_norm"), dict):
+                    from osrl_arena.errors import ArtifactError
+
+                    raise ArtifactError(f"{ck / 'meta.json'} lacks the VecNormalize statistics; {remedy}")
+                _load_norm_stats(venv, meta["obs_norm"])
+            # A fresh PPO of cfg with the checkpoint's tensors (never unpickled).
+            state_file = checkpoints.state_path(ck, int(meta["timesteps"]))
+            checkpoints.restore_state(model, checkpoints.load_state(state_file, remedy), str(state_file), remedy)
             # Resumed episodes get fresh seeds that depend on the step only, not on the seeds of step 0.
             model.set_random_seed(cfg.seed + model.num_timesteps)
             print(f"{_tag(cfg)} resuming {run} at {model.num_timesteps} steps", flush=True)
-        else:
-            model = _ppo(cfg, venv, str(run / "tb"))
         progress = _progress_callback(cfg, run, meta, lambda: _norm_stats(venv))
         remaining = cfg.timesteps - model.num_timesteps
         if remaining > 0:

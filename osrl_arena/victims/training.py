@@ -1,16 +1,29 @@
-"""Training victims with stable-baselines3: DDPG, TD3, SAC and SA-DDPG, resumable.
+"""Training victims with stable-baselines3: DDPG, TD3, SAC and SA-DDPG, resumable without unpickling.
 
 A run lives in one folder::
 
-    RUN/checkpoint/model.zip     the SB3 model, optimisers included (not committed: made again by resuming)
-    RUN/checkpoint/replay.pkl    the replay buffer (not committed: tens of MB)
-    RUN/best/model.zip           the model with the best periodic evaluation so far
-    RUN/progress.csv             one line per evaluation: timesteps, wall seconds, mean and std return
-    RUN/tb/                      TensorBoard logs
+    RUN/checkpoint/state-STEPS.pt   policy, target nets, optimisers (Adam moments) and counters: tensors only
+    RUN/checkpoint/replay-STEPS.npz the replay buffer's filled arrays with pos and full (tens of MB)
+    RUN/checkpoint/meta.json        written last: format, timesteps, wall seconds (the checkpoint is what it names)
+    RUN/checkpoint/model.zip        the SB3 zip of the same step, for scripts/watch_checkpoints.py and
+                                    ship-victim; the resume never reads it
+    RUN/best/model.zip              the model with the best periodic evaluation so far
+    RUN/progress.csv                one line per evaluation: timesteps, wall seconds, mean and std return
+    RUN/tb/                         TensorBoard logs
 
-Running the same command again resumes from ``RUN/checkpoint``. If the replay buffer is missing (a fresh
-clone where only the committed parts survive), training resumes from the model with an empty buffer, which
-SB3 refills for ``learning_starts`` steps before updating again.
+(None of it is committed: ``.gitignore`` excludes ``runs/**/checkpoint/``.) Running the same command again
+resumes from ``RUN/checkpoint`` through :mod:`osrl_arena.checkpoints`: a fresh model is built from the run's
+config and the tensors are loaded into it (``torch.load(weights_only=True)``, ``np.load(allow_pickle=False)``):
+nothing is unpickled. If the replay file is missing, training resumes from the model with an empty buffer,
+which SB3 refills for ``learning_starts`` steps before updating again. A checkpoint of the older pickle-based
+format (``model.zip`` resumed with SB3's ``load``, ``replay.pkl``) is refused in one line: use a new ``--run``
+folder, or delete ``RUN/checkpoint`` to train that run again from step 0.
+
+What a resume restores exactly: the weights, the Adam moments and step counts, SAC's entropy coefficient, the
+replay buffer, the step/update/episode counters and SA-DDPG's cached feature stds. What it does not: the
+episode in progress at the checkpoint (the resumed run starts a fresh episode, as SB3's own resume did) and the
+random streams, which are reseeded from ``seed + timesteps``. A resumed run is therefore deterministic (the
+same checkpoint resumes to the same weights), but not bit-identical to an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -185,13 +198,14 @@ class VictimTrainConfig:
             self.sa_eps = get_task(self.task).small_eps
 
 
-def _make_model(cfg: VictimTrainConfig, env: gym.Env, tb: str) -> Any:
+def _make_model(cfg: VictimTrainConfig, env: gym.Env, tb: str, buffer_size: int | None = None) -> Any:
+    """A fresh model of ``cfg`` (``buffer_size``: a resumed run's, kept when ``timesteps`` was extended)."""
     n_act = env.action_space.shape[0]
     common = dict(
         policy="MlpPolicy",
         env=env,
         learning_rate=cfg.learning_rate,
-        buffer_size=min(cfg.buffer_size, cfg.timesteps),
+        buffer_size=buffer_size or min(cfg.buffer_size, cfg.timesteps),
         learning_starts=cfg.learning_starts,
         batch_size=cfg.batch_size,
         policy_kwargs=dict(net_arch=list(cfg.net_arch)),
@@ -233,11 +247,30 @@ def _init_weights(model: Any, cfg: VictimTrainConfig) -> None:
         ) from err
 
 
-def _load_model(cfg: VictimTrainConfig, path: Path, env: gym.Env) -> Any:
-    # Our own checkpoint, written by this function's caller: SB3's pickle-based load is acceptable here
-    # (untrusted artifacts go through osrl_arena.victims.load_victim, which never unpickles).
-    cls = {"ddpg": DDPG, "td3": TD3, "sac": SAC, "sa-ddpg": SADDPG, "sa-td3": SATD3}[cfg.algo]
-    return cls.load(path, env=env, device="cpu")
+_LEGACY_REMEDY = "use a new --run folder, or delete {ck} to train this run again from step 0"
+
+
+def _resume_model(cfg: VictimTrainConfig, ck: Path, meta: dict[str, Any], env: gym.Env, tb: str) -> Any:
+    """A fresh model of ``cfg`` with the state of checkpoint ``ck`` (tensors and arrays only: never unpickled)."""
+    from osrl_arena import checkpoints
+
+    steps = int(meta["timesteps"])
+    remedy = _LEGACY_REMEDY.format(ck=ck)
+    state = checkpoints.load_state(checkpoints.state_path(ck, steps), remedy)
+    model = _make_model(cfg, env, tb, buffer_size=int(state["buffer_size"]) or None)
+    checkpoints.restore_state(model, state, str(checkpoints.state_path(ck, steps)), remedy)
+    obs_std = state["extra"].get("obs_std")
+    if cfg.algo in STATE_ADVERSARIAL and obs_std is not None:
+        model._obs_std = obs_std.to(th.float32)
+    replay = checkpoints.replay_path(ck, steps)
+    if replay.is_file():
+        checkpoints.load_replay(model.replay_buffer, replay, remedy)
+    else:
+        print(f"resuming {ck.parent} without its replay buffer: refilling it first", file=sys.stderr)
+        model.learning_starts = model.num_timesteps + cfg.learning_starts
+    # The episode in progress is not restored: the resumed run starts fresh ones, seeded by the step alone.
+    model.set_random_seed(cfg.seed + model.num_timesteps)
+    return model
 
 
 def evaluate_policy_returns(model: Any, task: str, episodes: int, seed: int) -> np.ndarray:
@@ -302,16 +335,22 @@ class _Progress(BaseCallback):
         return True
 
     def save_checkpoint(self) -> None:
+        from osrl_arena import checkpoints
+
         ck = self.run / "checkpoint"
         ck.mkdir(parents=True, exist_ok=True)
-        # Write to temporary names, then rename: a kill mid-save leaves the previous checkpoint intact.
-        self.model.save(ck / "model.tmp.zip")
-        self.model.save_replay_buffer(ck / "replay.tmp.pkl")
-        meta = {"timesteps": self.num_timesteps, "wall_s": self._wall()}
-        (ck / "meta.tmp.json").write_text(json.dumps(meta))
+        t = self.num_timesteps
+        # Each file to a temporary name, then renamed; meta.json (naming the step) last, and the previous
+        # step's files removed after it: a kill at any moment leaves one complete checkpoint.
+        obs_std = getattr(self.model, "_obs_std", None)
+        checkpoints.save_state(self.model, checkpoints.state_path(ck, t), {} if obs_std is None else {"obs_std": obs_std})
+        checkpoints.save_replay(self.model.replay_buffer, checkpoints.replay_path(ck, t))
+        self.model.save(ck / "model.tmp.zip")  # for scripts/watch_checkpoints.py; never read by the resume
         os.replace(ck / "model.tmp.zip", ck / "model.zip")
-        os.replace(ck / "replay.tmp.pkl", ck / "replay.pkl")
+        meta = {"format": checkpoints.FORMAT, "timesteps": t, "wall_s": self._wall()}
+        (ck / "meta.tmp.json").write_text(json.dumps(meta))
         os.replace(ck / "meta.tmp.json", ck / "meta.json")
+        checkpoints.remove_other_steps(ck, t)
 
 
 def checkpoint_steps(run: Path) -> int | None:
@@ -340,22 +379,18 @@ def train_victim(cfg: VictimTrainConfig, run: Path) -> Path:
             raise ValueError(
                 f"{run} holds a run with another config ({saved}); use a new --run folder or delete it"
             )
+    from osrl_arena import checkpoints
+
+    ck = run / "checkpoint"
+    # ArtifactError for an old pickle-based checkpoint, before anything is written to the run.
+    meta = checkpoints.find_checkpoint(ck, _LEGACY_REMEDY.format(ck=ck))
     cfg_file.write_text(json.dumps(asdict(cfg), indent=1))
     env = gym.make(cfg.task)
-    ck = run / "checkpoint"
     start_wall = 0.0
-    if (ck / "model.zip").exists():
-        model = _load_model(cfg, ck / "model.zip", env)
-        meta = json.loads((ck / "meta.json").read_text())
+    if meta is not None:
+        # A fresh model of cfg (total_for_ramp = the possibly extended timesteps) with the checkpoint's state.
+        model = _resume_model(cfg, ck, meta, env, str(run / "tb"))
         start_wall = float(meta["wall_s"])
-        model.tensorboard_log = str(run / "tb")
-        if (ck / "replay.pkl").exists():
-            model.load_replay_buffer(ck / "replay.pkl")
-        else:
-            print(f"resuming {run} without its replay buffer: refilling it first", file=sys.stderr)
-            model.learning_starts = model.num_timesteps + cfg.learning_starts
-        if cfg.algo in STATE_ADVERSARIAL:
-            model.total_for_ramp = cfg.timesteps
         print(f"resuming {run} at {model.num_timesteps} steps", flush=True)
     else:
         model = _make_model(cfg, env, str(run / "tb"))
