@@ -119,6 +119,13 @@ _KNOWN_PREFIXES = {
     "onpolicy": ("mlp_extractor.policy_net.", "mlp_extractor.value_net.", "action_net.", "value_net.", "log_std"),
 }
 _KEPT_ENTRIES = ("data", "policy.pth", "pytorch_variables.pth", "_stable_baselines3_version", "system_info.txt")
+# Caps on what a zip may make the loader read (declared sizes, checked before decompressing anything;
+# zipfile never returns more than an entry's declared size). Entries the loader does not use are never read.
+_MiB = 1 << 20
+MAX_WEIGHTS_ENTRY_BYTES = 256 * _MiB  # any ``*.pth`` entry
+MAX_TEXT_ENTRY_BYTES = 16 * _MiB  # ``data`` (JSON), ``_stable_baselines3_version``, ``system_info.txt``
+MAX_READ_BYTES = 512 * _MiB  # all the entries read from one zip together
+MAX_ZIP_FILE_BYTES = 1024 * _MiB  # the zip file itself (it is read whole, to hash it)
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _CARD_FORMAT = "osrl_arena victim card v1"
 
@@ -195,23 +202,61 @@ def _torch_load_tensors(blob: bytes, what: str, path: Path) -> Any:
     return load_tensors(blob, f"{path}: {what}", "re-save the model with stable-baselines3's model.save, or copy it again")
 
 
+def _entry_cap(name: str) -> int:
+    return MAX_WEIGHTS_ENTRY_BYTES if name.endswith(".pth") else MAX_TEXT_ENTRY_BYTES
+
+
+def _read_entries(archive: zipfile.ZipFile, names: Sequence[str], path: Path) -> dict[str, bytes]:
+    """``names``' bytes, each checked against its cap (and all of them against ``MAX_READ_BYTES``) before
+    anything is decompressed: :class:`ArtifactError` naming the entry, its declared size and the cap."""
+    infos = [archive.getinfo(n) for n in names]
+    for info in infos:
+        cap = _entry_cap(info.filename)
+        if info.file_size > cap:
+            raise ArtifactError(
+                f"{path}: entry {info.filename!r} declares {info.file_size} bytes uncompressed, over the cap of "
+                f"{cap} bytes for it; the zip is not a plain SB3 model (or is a zip bomb): pass the model.zip "
+                "written by model.save"
+            )
+    total = sum(info.file_size for info in infos)
+    if total > MAX_READ_BYTES:
+        raise ArtifactError(
+            f"{path}: entries {list(names)} declare {total} bytes uncompressed in all, over the cap of "
+            f"{MAX_READ_BYTES} bytes; the zip is not a plain SB3 model: pass the model.zip written by model.save"
+        )
+    return {info.filename: archive.read(info) for info in infos}
+
+
+def _read_raw(path: Path) -> bytes:
+    try:
+        size = path.stat().st_size
+        if size > MAX_ZIP_FILE_BYTES:
+            raise ArtifactError(
+                f"{path} is {size} bytes, over the cap of {MAX_ZIP_FILE_BYTES} bytes for a model zip; "
+                "pass the model.zip written by model.save (MlpPolicy zips are a few MB)"
+            )
+        return path.read_bytes()
+    except OSError as err:
+        raise ArtifactError(f"cannot read {path}: {err}") from err
+
+
 def _read_artifact(path: Path, raw: bytes | None = None) -> _Artifact:
+    """Read ``data`` and ``policy.pth`` (and the small entries of ``_KEPT_ENTRIES``) of an SB3 zip; any other
+    entry is left compressed, so an unused entry, however large, costs nothing."""
     if raw is None:
-        try:
-            raw = path.read_bytes()
-        except OSError as err:
-            raise ArtifactError(f"cannot read {path}: {err}") from err
+        raw = _read_raw(path)
     sha = hashlib.sha256(raw).hexdigest()
     try:
         with zipfile.ZipFile(io.BytesIO(raw)) as archive:
             names = archive.namelist()
             missing = [n for n in ("data", "policy.pth") if n not in names]
             if missing:
+                shown = names if len(names) <= 20 else [*names[:20], f"... {len(names) - 20} more"]
                 raise ArtifactError(
                     f"{path} is a zip but not an SB3 model: expected entries 'data' and 'policy.pth', "
-                    f"missing {missing} (it has {names}); pass the model.zip written by model.save"
+                    f"missing {missing} (it has {shown}); pass the model.zip written by model.save"
                 )
-            entries = {n: archive.read(n) for n in names}
+            entries = _read_entries(archive, [n for n in _KEPT_ENTRIES if n in names], path)
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as err:
         if isinstance(err, ArtifactError):
             raise
@@ -782,10 +827,7 @@ def _checked_artifact(source: str | os.PathLike[str], trust: bool, algo: str | N
     if algo is not None and algo not in ALGOS:
         raise ArtifactError(f"algo must be one of {', '.join(ALGOS)}, got {algo!r}")
     card = _read_card(card_path) if card_path is not None else {}
-    try:
-        raw = path.read_bytes()
-    except OSError as err:
-        raise ArtifactError(f"cannot read {path}: {err}") from err
+    raw = _read_raw(path)
     sha = hashlib.sha256(raw).hexdigest()
     if card_path is None and not trust and algo is None:
         raise ArtifactError(
@@ -907,13 +949,21 @@ def _slim_zip(art: _Artifact) -> bytes:
     optimisers stay but with their per-parameter state (Adam moments: twice the network) emptied; an
     optimizer loads such a state dict and starts its moments afresh.
     """
+    # The optimisers' ``*.pth`` entries besides those _read_artifact read; any other entry is dropped unread.
+    try:
+        with zipfile.ZipFile(io.BytesIO(art.raw)) as source:
+            extra = [n for n in source.namelist() if n.endswith(".pth") and n not in art.entries]
+            entries = {**art.entries, **_read_entries(source, extra, art.path)}
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as err:
+        raise ArtifactError(
+            f"{art.path}: cannot read its optimiser entries ({type(err).__name__}: {err}); the file is "
+            "truncated or corrupt: copy or download it again"
+        ) from err
     out = io.BytesIO()
     with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-        for name in sorted(art.entries):
-            blob = art.entries[name]
+        for name in sorted(entries):
+            blob = entries[name]
             if name not in _KEPT_ENTRIES:
-                if not name.endswith(".pth"):
-                    continue
                 opt = _torch_load_tensors(blob, name, art.path)
                 if not (isinstance(opt, dict) and "param_groups" in opt):
                     continue
