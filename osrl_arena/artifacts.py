@@ -30,9 +30,28 @@ def package_versions(packages: Iterable[str] = RECORDED_PACKAGES) -> dict[str, s
     return out
 
 
+def _refused_global(message: str) -> str:
+    """``io.open`` from torch's "Unsupported global: GLOBAL io.open was not ..." (or "" if it names none)."""
+    import re
+
+    found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", message)
+    return found.group(1) if found else ""
+
+
+def one_line(text: str) -> str:
+    """``text`` without ANSI escapes, its whitespace runs (newlines, tabs) folded into single spaces."""
+    import re
+
+    return " ".join(re.sub(r"\x1b\[[0-9;]*m", "", text).split())
+
+
 def load_tensors(blob: bytes, what: str, remedy: str) -> Any:
     """``torch.load`` of ``blob`` with ``weights_only=True`` (tensors and plain containers only: never runs pickled
-    code), or :class:`~osrl_arena.errors.ArtifactError` in one line naming ``what`` and ending in ``remedy``."""
+    code), or :class:`~osrl_arena.errors.ArtifactError` in one line naming ``what`` and ending in ``remedy``.
+
+    torch's own refusal is several lines inviting ``weights_only=False``; it is replaced by one line naming
+    the refused global.
+    """
     import io
     import pickle
 
@@ -44,12 +63,22 @@ def load_tensors(blob: bytes, what: str, remedy: str) -> Any:
         return torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
         # weights_only=True refuses any object but tensors and plain containers: loading it would run code.
-        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        name = _refused_global(str(err))
+        detail = f" (it needs {name})" if name else ""
         raise ArtifactError(
-            f"{what} holds objects other than tensors, which would need unpickling to load (refused: {first}); {remedy}"
+            f"{what} holds pickled Python objects{detail}, not plain tensors; osrl_arena never unpickles "
+            f"artifacts: {remedy}"
         ) from err
     except Exception as err:  # torch raises RuntimeError, EOFError, ... on malformed input
-        first = str(err).splitlines()[0] if str(err) else "no detail"
+        text = one_line(str(err))
+        if "Weights only load failed" in text or "Unsupported global" in text:  # an older torch's RuntimeError
+            name = _refused_global(text)
+            detail = f" (it needs {name})" if name else ""
+            raise ArtifactError(
+                f"{what} holds pickled Python objects{detail}, not plain tensors; osrl_arena never unpickles "
+                f"artifacts: {remedy}"
+            ) from err
+        first = text[:200] if text else "no detail"
         raise ArtifactError(
             f"{what} ({len(blob)} bytes) is not a readable torch file ({type(err).__name__}: {first}); it is "
             f"truncated or corrupt: {remedy}"

@@ -21,7 +21,7 @@ import torch
 
 from osrl_arena.dynamics.models import KINDS, DynamicsModel, build_model
 from osrl_arena.errors import ArtifactError
-from osrl_arena.artifacts import policies_dir
+from osrl_arena.artifacts import load_tensors, one_line, policies_dir
 
 CARD_FORMAT = "osrl-arena/dynamics-card-v1"
 
@@ -123,15 +123,14 @@ def load_dynamics(path: str | Path) -> tuple[DynamicsModel, dict[str, Any]]:
             f"{pt}: sha256 {digest[:12]}... does not match the card's {str(card.get('sha256'))[:12]}...; the file "
             "was modified or truncated. Re-run train-dynamics to make it again, or restore it from git"
         )
-    try:
-        tensors = torch.load(io.BytesIO(blob), weights_only=True, map_location="cpu")
-    except Exception as err:  # torch raises several types for malformed or non-tensor payloads
-        raise ArtifactError(f"{pt}: cannot read tensors with torch.load(weights_only=True): {err}") from err
+    tensors = load_tensors(
+        blob, str(pt), "re-save it with torch.save(model.state_dict()) (tensors only), or re-run train-dynamics"
+    )
     if not isinstance(tensors, dict) or not all(isinstance(v, torch.Tensor) for v in tensors.values()):
         raise ArtifactError(f"{pt}: expected a dict of tensors, got {type(tensors).__name__}")
     try:
         model = build_model(card["model"])
         model.load_state_dict(tensors, strict=True)
     except (KeyError, ValueError, RuntimeError) as err:
-        raise ArtifactError(f"{pt}: weights do not fit the card's model {card.get('model')}: {err}") from err
+        raise ArtifactError(f"{pt}: weights do not fit the card's model {card.get('model')}: {one_line(str(err))}") from err
     return model.eval(), card
