@@ -50,7 +50,9 @@ def run_leaderboard(args: argparse.Namespace) -> int:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from osrl_arena.leaderboard.io import load_episodes
+    from osrl_arena.leaderboard.io import check_report_folder, load_episodes
+
+    check_report_folder(args.out)  # before loading the store (and the plotting libraries)
     from osrl_arena.leaderboard.report import write_report
 
     df = load_episodes(args.db)

@@ -69,3 +69,21 @@ def _checked(df: pd.DataFrame, path: Path) -> pd.DataFrame:
     for col in ("task", "victim", "attacker", "shield", "schedule"):
         df[col] = df[col].astype(str)
     return df
+
+
+def check_report_folder(out: str | Path) -> Path:
+    """``out`` as a Path, or :class:`ArenaError` if it (or a folder above it, or its ``figures/``) is a file:
+    the report writes a folder, which ``mkdir`` cannot make there."""
+    out = Path(out)
+    hint = "report writes a folder (leaderboard.md, leaderboard.html, figures/); give a folder path"
+    if out.exists() and not out.is_dir():
+        raise ArenaError(f"--out {out} is a file; {hint}")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ArenaError(f"--out {out} is inside {parent}, which is a file, not a folder; {hint}")
+            break
+    figures = out / "figures"
+    if figures.exists() and not figures.is_dir():
+        raise ArenaError(f"--out {out} holds a file named figures, where the report puts its plots; {hint}")
+    return out

@@ -29,6 +29,7 @@ from matplotlib.figure import Figure
 
 from osrl_arena.errors import ArenaError
 from osrl_arena.leaderboard import metrics as M
+from osrl_arena.leaderboard.io import check_report_folder
 from osrl_arena.leaderboard.tables import (
     LADDER_LABEL,
     Leaderboard,
@@ -231,11 +232,11 @@ def write_report(
     Returns:
         ``(md_path, html_path)``.
     """
+    out = check_report_folder(out_dir)
     gen = np.random.default_rng(rng)
     if "norm_return" not in df.columns:
         df = M.normalised_returns(df)
     board = build_leaderboard(df, task, rng=gen, reps=reps, conf=conf)
-    out = Path(out_dir)
     (out / "figures").mkdir(parents=True, exist_ok=True)
 
     heat: dict[int, _Plot] = {}
