@@ -143,7 +143,7 @@ def _from_run(args: argparse.Namespace) -> dict[str, Any]:
         model_zip=model_zip,
         task=args.task or config["task"],
         algo=args.algo or config["algo"],
-        command=args.command or train_command(config, run_dir),
+        command=args.train_command or train_command(config, run_dir),
         hyperparameters=config,
         timesteps=args.timesteps if args.timesteps is not None else timesteps,
         seed=args.seed if args.seed is not None else int(config["seed"]),
@@ -154,7 +154,7 @@ def _from_run(args: argparse.Namespace) -> dict[str, Any]:
 
 def _from_zip(args: argparse.Namespace) -> dict[str, Any]:
     needed = {"--task": args.task, "--algo": args.algo, "--timesteps": args.timesteps, "--seed": args.seed,
-              "--wall-time-s": args.wall_time_s, "--command": args.command}
+              "--wall-time-s": args.wall_time_s, "--command": args.train_command}
     missing = [flag for flag, value in needed.items() if value is None]
     if missing:
         raise ValueError(f"ship-victim --zip needs {', '.join(missing)} (a run folder has them: use --run)")
@@ -162,7 +162,7 @@ def _from_zip(args: argparse.Namespace) -> dict[str, Any]:
     if not isinstance(hyper, dict):
         raise ValueError(f"--hyperparameters must be a JSON object, got {args.hyperparameters!r}")
     return dict(
-        model_zip=Path(args.zip), task=args.task, algo=args.algo, command=args.command, hyperparameters=hyper,
+        model_zip=Path(args.zip), task=args.task, algo=args.algo, command=args.train_command, hyperparameters=hyper,
         timesteps=args.timesteps, seed=args.seed, wall_time_s=args.wall_time_s, source=str(args.zip),
     )
 
@@ -260,7 +260,9 @@ def register(subparsers: Any) -> None:
     ship.add_argument("--timesteps", type=int, help="training steps of the model (default: the run's)")
     ship.add_argument("--seed", type=int, help="training seed (default: the run's)")
     ship.add_argument("--wall-time-s", type=float, help="training wall time in seconds (default: the run's)")
-    ship.add_argument("--command", help="the exact training command (default: rebuilt from the run's config)")
+    # dest is not "command": that is the dispatcher's subcommand name (osrl_arena.cli), which it would overwrite.
+    ship.add_argument("--command", dest="train_command", metavar="COMMAND",
+                      help="the exact training command (default: rebuilt from the run's config)")
     ship.add_argument("--hyperparameters", help="with --zip: training hyperparameters as a JSON object")
     ship.add_argument("--obs-norm", help="JSON file with VecNormalize statistics obs_mean, obs_var, clip_obs")
     ship.add_argument("--episodes", type=int, default=50, help="evaluation episodes, seeds 0..episodes-1 (default: 50)")
