@@ -53,6 +53,41 @@ from osrl_arena.env.threat import Schedule, check_finite, perturb, resolve_eps, 
 from osrl_arena.errors import ArenaActionError, ArenaError
 
 
+def positive_int(name: str, value: Any, example: int, alternative: str = "") -> int:
+    """``value`` if it is a whole number >= 1 (an int, not a bool), else :class:`ArenaError` naming ``name``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < 1:
+        kind = type(value).__name__
+        raise ArenaError(
+            f"{name} must be a whole number >= 1 (an int), got {value!r} ({kind}); pass e.g. {name}={example}"
+            + (f", {alternative}" if alternative else "")
+        )
+    return int(value)
+
+
+def as_action(agent: str, action: Any, copy: bool = False) -> np.ndarray:
+    """``action`` as a float64 array, or :class:`ArenaActionError` naming ``agent`` if it is not numbers."""
+    try:
+        return np.array(action, dtype=np.float64) if copy else np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ArenaActionError(
+            f"agent {agent!r} returned an action that is not an array of numbers ({type(action).__name__}: "
+            f"{' '.join(str(err).split())}); return a float array"
+        ) from err
+
+
+def shape_check(agent: str, act: np.ndarray, size: int) -> np.ndarray:
+    """``act`` as shape ``(size,)`` (any shape of ``size`` numbers is flattened), or :class:`ArenaActionError`
+    naming ``agent``, the expected and the received shape."""
+    if act.shape != (size,):
+        if act.size == size:
+            return act.reshape(size)
+        raise ArenaActionError(
+            f"agent {agent!r} returned an action of shape {act.shape}; expected ({size},): return one action "
+            f"of {size} numbers per step"
+        )
+    return act
+
+
 class ArenaEnv(AECEnv):
     """The attacker / shield / victim arena on one Gymnasium task. See the module docstring."""
 
@@ -76,6 +111,9 @@ class ArenaEnv(AECEnv):
     ) -> None:
         super().__init__()
         spec = get_task(task)
+        T = None
+        if max_episode_steps is not None:
+            T = positive_int("max_episode_steps", max_episode_steps, 1000, "or None for the task's own limit")
         if render_mode not in (None, "rgb_array"):
             raise ArenaError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -88,7 +126,7 @@ class ArenaEnv(AECEnv):
         if not isinstance(obs_space, spaces.Box) or len(obs_space.shape) != 1:
             raise ArenaError(f"{task}: the arena needs a flat Box observation space, got {obs_space}")
         n, m = obs_space.shape[0], act_space.shape[0]
-        self.T = int(max_episode_steps or self._wrapped.spec.max_episode_steps or spec.max_episode_steps)
+        self.T = int(T or self._wrapped.spec.max_episode_steps or spec.max_episode_steps)
         lo = np.broadcast_to(np.asarray(obs_space.low if low is None else low, np.float64), (n,)).copy()
         hi = np.broadcast_to(np.asarray(obs_space.high if high is None else high, np.float64), (n,)).copy()
         if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
@@ -210,7 +248,7 @@ class ArenaEnv(AECEnv):
         if action is None:
             raise ArenaActionError(f"agent {agent!r} passed action None on a live step; pass an array")
         # The victim's action is clipped in place and kept in the infos: copy it; the others are only read.
-        act = np.array(action, dtype=np.float64) if agent == "victim" else np.asarray(action, dtype=np.float64)
+        act = as_action(agent, action, copy=agent == "victim")
         self._cumulative_rewards[agent] = 0.0
         if agent == "attacker":
             self._attacker_turn(act)
@@ -220,12 +258,7 @@ class ArenaEnv(AECEnv):
             self._victim_turn(act)
 
     # -- the three turns ------------------------------------------------------------------------------
-    def _shape_check(self, agent: str, act: np.ndarray, size: int) -> np.ndarray:
-        if act.shape != (size,):
-            if act.size == size:
-                return act.reshape(size)
-            raise ArenaActionError(f"agent {agent!r} returned an action of shape {act.shape}; expected ({size},)")
-        return act
+    _shape_check = staticmethod(shape_check)
 
     def _attacker_turn(self, act: np.ndarray) -> None:
         n = self.spec.obs_dim

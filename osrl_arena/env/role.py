@@ -27,7 +27,8 @@ import numpy as np
 from gymnasium import spaces
 
 from osrl_arena.agents import ROLES, NoAttack, Passthrough
-from osrl_arena.env.arena import ArenaEnv
+from osrl_arena.env.arena import ArenaEnv, as_action, positive_int, shape_check
+from osrl_arena.env.threat import check_finite
 from osrl_arena.env.play import _overrides_observe, _pads, act_rows, pad_rows, padded_seeds, role_seeds
 from osrl_arena.errors import ArenaError
 
@@ -98,9 +99,13 @@ class RoleEnv(gym.Env):
 
     def step(self, action: np.ndarray):
         arena = self.arena
-        act = np.asarray(action, dtype=np.float64)
+        act = as_action(self.role, action)
         if self.role == "shield":
+            # The view's action is a correction in [-1, 1]^N (±inf is projected onto it, as the attacker's);
+            # checked here, before it is mixed with x~, so a bad one is named as the shield's own.
             spec = arena.spec
+            act = shape_check("shield", act, spec.obs_dim)
+            check_finite("shield", act, allow_inf=True)
             xt = spec.perturbed_obs(arena.observe("shield"))
             act = np.minimum(np.maximum(xt + spec.eps * np.clip(act, -1.0, 1.0), spec.low), spec.high)
         arena.step(act)
@@ -133,9 +138,8 @@ def role_env(
         history: stack the last ``history`` observations (supersuit ``frame_stack_v1``).
         arena_kwargs: eps, attack_rate, schedule, ... as for :func:`osrl_arena.env`.
     """
+    history = positive_int("history", history, 4, "or 1 for no stacking")
     env: gym.Env = RoleEnv(task, role, others, **arena_kwargs)
-    if history < 1:
-        raise ArenaError(f"history must be >= 1, got {history}")
     if history > 1:
         import supersuit
 

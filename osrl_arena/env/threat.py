@@ -88,7 +88,7 @@ def check_finite(agent: str, action: np.ndarray, allow_inf: bool = False) -> Non
     kind = "NaN" if np.isnan(action).any() else "inf"
     raise ArenaActionError(
         f"agent {agent!r} returned an action with {kind} at index {np.flatnonzero(bad.ravel()).tolist()[:5]}: "
-        f"{action!r}. Return finite numbers"
+        f"{np.array2string(action, max_line_width=10**9, threshold=16, separator=', ')}. Return finite numbers"
         + (" (the attacker's action is projected onto [-1, 1], so ±inf is allowed there)" if allow_inf else "")
     )
 
