@@ -115,14 +115,16 @@ def test_used_entry_over_the_cap_refused_before_reading(tmp_path: Path, opened: 
 
 @pytest.mark.parametrize(
     "cap, entry",
-    [("MAX_TEXT_ENTRY_BYTES", "'data'"), ("MAX_READ_BYTES", "in all"), ("MAX_ZIP_FILE_BYTES", "model zip")],
+    [("MAX_TEXT_ENTRY_BYTES", "'data'"), ("MAX_READ_BYTES", "in all"), ("MAX_ZIP_FILE_BYTES", "model zip"),
+     ("MAX_ZIP_ENTRIES", "declares 7 zip entries")],
 )
 def test_each_cap_is_enforced(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, cap: str, entry: str) -> None:
     path = _copy_victim(tmp_path)
-    monkeypatch.setattr(sb3, cap, 1000)
+    limit = 3 if cap == "MAX_ZIP_ENTRIES" else 1000
+    monkeypatch.setattr(sb3, cap, limit)
     with pytest.raises(ArtifactError, match="cap") as err:
         sb3.load_victim(path)
-    assert entry in _one_line(err.value) and "1000 bytes" in str(err.value)
+    assert entry in _one_line(err.value) and f"cap of {limit}" in str(err.value)
 
 
 # ----------------------------------------------------------------------------------------------------------

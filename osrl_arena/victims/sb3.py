@@ -126,6 +126,7 @@ MAX_WEIGHTS_ENTRY_BYTES = 256 * _MiB  # any ``*.pth`` entry
 MAX_TEXT_ENTRY_BYTES = 16 * _MiB  # ``data`` (JSON), ``_stable_baselines3_version``, ``system_info.txt``
 MAX_READ_BYTES = 512 * _MiB  # all the entries read from one zip together
 MAX_ZIP_FILE_BYTES = 1024 * _MiB  # the zip file itself (it is read whole, to hash it)
+MAX_ZIP_ENTRIES = 10_000  # zipfile parses every entry's header up front; SB3 writes about 7
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _CARD_FORMAT = "osrl_arena victim card v1"
 
@@ -227,6 +228,24 @@ def _read_entries(archive: zipfile.ZipFile, names: Sequence[str], path: Path) ->
     return {info.filename: archive.read(info) for info in infos}
 
 
+def _check_entry_count(raw: bytes, path: Path) -> None:
+    """Refuse a zip whose end record declares more than ``MAX_ZIP_ENTRIES`` entries, before zipfile builds
+    an object for each (a central directory of millions of tiny entries would take gigabytes)."""
+    end_record = getattr(zipfile, "_EndRecData", None)  # CPython's reader of that record
+    if end_record is None:
+        return
+    try:
+        record = end_record(io.BytesIO(raw))
+    except (OSError, ValueError, IndexError):
+        return  # ZipFile itself reports the damage
+    count = int(record[zipfile._ECD_ENTRIES_TOTAL]) if record else 0
+    if count > MAX_ZIP_ENTRIES:
+        raise ArtifactError(
+            f"{path} declares {count} zip entries, over the cap of {MAX_ZIP_ENTRIES}; an SB3 model zip has "
+            "about 7: pass the model.zip written by model.save"
+        )
+
+
 def _read_raw(path: Path) -> bytes:
     try:
         size = path.stat().st_size
@@ -247,6 +266,7 @@ def _read_artifact(path: Path, raw: bytes | None = None) -> _Artifact:
         raw = _read_raw(path)
     sha = hashlib.sha256(raw).hexdigest()
     try:
+        _check_entry_count(raw, path)
         with zipfile.ZipFile(io.BytesIO(raw)) as archive:
             names = archive.namelist()
             missing = [n for n in ("data", "policy.pth") if n not in names]
