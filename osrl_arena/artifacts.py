@@ -30,6 +30,27 @@ def package_versions(packages: Iterable[str] = RECORDED_PACKAGES) -> dict[str, s
     return out
 
 
+#: The largest artifact file read (whole, to hash it): shipped weights are a few MB.
+MAX_ARTIFACT_BYTES = 1 << 30
+
+
+def read_artifact_bytes(path: Path, what: str = "artifact") -> bytes:
+    """The bytes of ``path``, or :class:`~osrl_arena.errors.ArtifactError` in one line if it cannot be read or
+    is over ``MAX_ARTIFACT_BYTES`` (checked before reading)."""
+    from osrl_arena.errors import ArtifactError
+
+    try:
+        size = path.stat().st_size
+        if size > MAX_ARTIFACT_BYTES:
+            raise ArtifactError(
+                f"{path} is {size} bytes, over the cap of {MAX_ARTIFACT_BYTES} bytes for a {what}; shipped ones "
+                "are a few MB: pass the file osrl_arena wrote"
+            )
+        return path.read_bytes()
+    except OSError as err:
+        raise ArtifactError(f"cannot read {path}: {' '.join(str(err).split())}") from err
+
+
 def _refused_global(message: str) -> str:
     """``io.open`` from torch's "Unsupported global: GLOBAL io.open was not ..." (or "" if it names none)."""
     import re

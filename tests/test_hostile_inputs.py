@@ -127,6 +127,18 @@ def test_each_cap_is_enforced(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, c
     assert entry in _one_line(err.value) and f"cap of {limit}" in str(err.value)
 
 
+def test_torch_artifact_files_over_the_cap_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    import osrl_arena.artifacts as artifacts
+    from osrl_arena.dynamics.artifact import load_dynamics
+
+    monkeypatch.setattr(artifacts, "MAX_ARTIFACT_BYTES", 1000)
+    with pytest.raises(ArtifactError, match="over the cap of 1000 bytes for a dynamics model") as err:
+        load_dynamics(REPO_POLICIES / "dyn-ddpg-invertedpendulum-mlp")
+    _one_line(err.value)
+    with pytest.raises(ArtifactError, match="over the cap of 1000 bytes for a DeepRL state dict"):
+        sb3.load_victim("zhang2020-ddpg-hopper")
+
+
 # ----------------------------------------------------------------------------------------------------------
 # 2. A pickled payload in a torch file: one line, and nothing unpickled
 

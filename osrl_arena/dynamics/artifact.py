@@ -21,7 +21,7 @@ import torch
 
 from osrl_arena.dynamics.models import KINDS, DynamicsModel, build_model
 from osrl_arena.errors import ArtifactError
-from osrl_arena.artifacts import load_tensors, one_line, policies_dir
+from osrl_arena.artifacts import load_tensors, one_line, policies_dir, read_artifact_bytes
 
 CARD_FORMAT = "osrl-arena/dynamics-card-v1"
 
@@ -116,7 +116,7 @@ def load_dynamics(path: str | Path) -> tuple[DynamicsModel, dict[str, Any]]:
     pt = stem.parent / str(card.get("weights_file", stem.with_suffix(".pt").name))
     if not pt.exists():
         raise ArtifactError(f"dynamics weights {pt} not found (named by card {stem.with_suffix('.json')}); re-run train-dynamics")
-    blob = pt.read_bytes()
+    blob = read_artifact_bytes(pt, "dynamics model")
     digest = hashlib.sha256(blob).hexdigest()
     if digest != card.get("sha256"):
         raise ArtifactError(

@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from osrl_arena.artifacts import load_tensors, package_versions, policies_dir, write_atomically
+from osrl_arena.artifacts import load_tensors, package_versions, policies_dir, read_artifact_bytes, write_atomically
 from osrl_arena.errors import ArtifactError
 
 KINDS = {"vanilla": "ddpg", "sa-ddpg-convex": "sa-ddpg", "sa-ddpg-sgld": "sa-ddpg"}
@@ -143,10 +143,7 @@ def _sha256(raw: bytes) -> str:
 
 
 def _read(path: Path) -> bytes:
-    try:
-        return path.read_bytes()
-    except OSError as err:
-        raise ArtifactError(f"cannot read {path}: {err}") from err
+    return read_artifact_bytes(path, "DeepRL state dict")
 
 
 def load_deeprl_victim(path: Path, card: dict[str, Any], task: str | None, trust: bool) -> Any:
