@@ -357,3 +357,23 @@ def test_play_refuses_non_integer_max_steps(capsys: pytest.CaptureFixture[str]) 
     with pytest.raises(SystemExit) as exit_:
         main(["play", "--victim", VICTIM, "--max-steps", "2.5"])
     assert exit_.value.code == 2 and "invalid int value: '2.5'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("value", BAD_STEPS)
+def test_train_dynamics_config_refuses_bad_max_episode_steps(value: Any) -> None:
+    from osrl_arena.dynamics.pipeline import TrainDynamicsConfig
+    from osrl_arena.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="max_episode_steps must be a whole number >= 1") as err:
+        TrainDynamicsConfig(victim=VICTIM, max_episode_steps=value)
+    _one_line(err.value)
+    assert TrainDynamicsConfig(victim=VICTIM, max_episode_steps=5).max_episode_steps == 5
+
+
+@pytest.mark.parametrize("value", [-5, 2.5, True, "7"])
+def test_sarsa_config_refuses_bad_max_episode_steps(value: Any) -> None:
+    from osrl_arena.victims.sarsa import SarsaConfig
+
+    with pytest.raises(ArenaError, match="--max-episode-steps must be an integer >= 0"):
+        SarsaConfig(victim="zhang2020-ddpg-hopper", max_episode_steps=value)
+    assert SarsaConfig(victim="zhang2020-ddpg-hopper", max_episode_steps=0).max_episode_steps == 0

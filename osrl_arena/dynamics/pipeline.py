@@ -78,6 +78,12 @@ class TrainDynamicsConfig:
             raise ConfigError("calibration_episodes and detection_episodes must be >= 1")
         if not 0.0 < self.target_fpr < 1.0:
             raise ConfigError(f"target_fpr must be in (0, 1), got {self.target_fpr}")
+        steps = self.max_episode_steps
+        if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+            raise ConfigError(
+                f"max_episode_steps must be a whole number >= 1 (an int), got {steps!r}; pass e.g. 100, or "
+                "leave it out for the task's own limit"
+            )
 
     @property
     def kinds(self) -> tuple[str, ...]:

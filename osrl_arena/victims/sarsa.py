@@ -77,8 +77,13 @@ class SarsaConfig:
                 raise ArenaError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value!r}")
         if not 0.0 <= self.gamma < 1.0:
             raise ArenaError(f"--gamma must be in [0, 1), got {self.gamma!r}")
-        if self.action_eps_start_step < 0 or self.max_episode_steps < 0:
-            raise ArenaError("--action-eps-start-step and --max-episode-steps must be >= 0")
+        for name in ("action_eps_start_step", "max_episode_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ArenaError(
+                    f"--{name.replace('_', '-')} must be an integer >= 0, got {value!r}"
+                    + (" (0: the task's own limit)" if name == "max_episode_steps" else "")
+                )
 
     def action_eps(self, step: int) -> float:
         frac = min(max((step - self.action_eps_start_step) / self.action_eps_steps, 0.0), 1.0)
