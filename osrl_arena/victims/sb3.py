@@ -5,7 +5,9 @@ are not JSON are cloudpickled and base64-encoded under ``:serialized:``) and ``p
 ``state_dict``). SB3's own ``load`` unpickles ``data``, which runs arbitrary code: a downloaded policy
 could do anything. :func:`load_victim` never unpickles. It reads the plain JSON fields of ``data`` only,
 loads ``policy.pth`` with ``torch.load(..., weights_only=True)`` (tensors only), and rebuilds the network
-from the artifact's card plus the parameter shapes in the state dict.
+from the artifact's card plus the parameter shapes in the state dict. It decompresses only the entries it uses,
+each checked against a size cap first (``MAX_WEIGHTS_ENTRY_BYTES`` and the others below), so an unused or a
+bloated entry costs no memory.
 
 Supported: DDPG, SA-DDPG and TD3 (``TD3Policy``), SAC (``SACPolicy``), PPO and A2C (``ActorCriticPolicy``),
 all with ``MlpPolicy`` on a flat ``Box`` observation and a ``Box`` action space.
