@@ -83,6 +83,64 @@ def test_sigkill_at_a_random_point_then_resume_gives_the_uninterrupted_rows(refe
     assert again["cells_played"] == 0 and again["cells_skipped"] == len(t.cells)
 
 
+def _group(pgid: int) -> list[int]:
+    """Pids of the live processes in process group ``pgid`` (the parent, forkserver, tracker and workers)."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = open(f"/proc/{entry}/stat").read()
+            except OSError:
+                continue
+            fields = stat.rsplit(")", 1)[1].split()
+            if fields[0] != "Z" and int(fields[2]) == pgid:
+                pids.append(int(entry))
+    return pids
+
+
+def _gone(pgid: int, within_s: float) -> bool:
+    deadline = time.time() + within_s
+    while time.time() < deadline:
+        if not _group(pgid):
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def _started(db, proc) -> None:
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if Store(db, readonly=True).conn.execute("SELECT COUNT(*) FROM cells").fetchone()[0] >= 1:
+                return
+        except Exception:
+            pass
+        time.sleep(0.05)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads process groups from /proc")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_the_parent_killed_alone_takes_its_workers_with_it(reference, tmp_path, sig):
+    """SIGTERM is handled like Ctrl-C (exit 143, one line); after SIGKILL the workers notice within a second."""
+    ref_db, t = reference
+    cfg = tmp_path / "t.toml"
+    cfg.write_text(CONFIG)
+    db = tmp_path / "term.db"
+    cmd = [sys.executable, "-m", "osrl_arena.cli", "tournament", str(cfg), "--db", str(db), "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    _started(db, proc)
+    assert proc.poll() is None, "the run finished before it could be signalled"
+    os.kill(proc.pid, sig)  # the parent only, as `kill PID` does
+    _, err = proc.communicate(timeout=60)
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 143 and err.strip().splitlines()[-1] == "osrl-arena tournament: terminated", err
+    assert _gone(proc.pid, within_s=10), f"left running: {_group(proc.pid)}"
+    assert "Traceback" not in err
+    rerun = subprocess.run(cmd, capture_output=True, text=True)
+    assert rerun.returncode == 0, rerun.stderr
+    pd.testing.assert_frame_equal(_rows(db), _rows(ref_db))
+
+
 def test_ray_backend_gives_the_same_rows(reference, tmp_path):
     pytest.importorskip("ray")
     ref_db, t = reference

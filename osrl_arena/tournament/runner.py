@@ -11,17 +11,20 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import queue as queue_mod
 import signal
 import sys
+import threading
 import time
+import uuid
 from functools import lru_cache
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
 from osrl_arena.env.arena import ArenaEnv
 from osrl_arena.errors import ArenaError
 from osrl_arena.tournament.config import Cell, Tournament
 from osrl_arena.tournament.engine import play_batch
-from osrl_arena.tournament.store import Store
+from osrl_arena.tournament.store import Store, process_alive
 
 BACKENDS = ("local", "ray")
 
@@ -49,24 +52,38 @@ def _file_sha256(path: str) -> str:
     return h.hexdigest()
 
 
+@lru_cache(maxsize=64)
+def cell_identity(victim: str, attacker: str, shield: str) -> dict[str, str]:
+    """What a cell's rows record of its artifacts: the victim's sha256, the shield's id and its dynamics
+    model's sha256, and the attacker's id (a learned attacker's with its file's sha256)."""
+    from osrl_arena.shields.presets import get_preset, make_shield
+
+    built = make_shield(shield, victim)
+    dyn = getattr(built, "dynamics", None)
+    shield_sha = getattr(dyn, "sha256", "") or getattr(built, "sha256", "") or ""
+    attacker_id = attacker
+    if attacker.startswith("learned:"):
+        attacker_id = f"{attacker}@{_file_sha256(attacker[len('learned:'):])[:16]}"
+    return {
+        "victim_sha256": str(getattr(_victim(victim), "sha256", "")),
+        "shield_id": get_preset(shield).id,
+        "shield_sha256": str(shield_sha),
+        "attacker_id": attacker_id,
+    }
+
+
 def build_agents(cell: Cell, spec: Any) -> tuple[Any, Any, Any, dict[str, str]]:
     """The attacker, shield and victim of ``cell``, set up for the arena ``spec``, and their identities."""
     from osrl_arena.attacks.registry import make_opponents
-    from osrl_arena.shields.presets import get_preset
 
     victim = _victim(cell.victim)
     victim.setup(spec)
     attacker, shield = make_opponents(cell.attacker, cell.shield, victim, cell.victim, spec)
-    dyn = getattr(shield, "dynamics", None)
-    shield_sha = getattr(dyn, "sha256", "") or getattr(shield, "sha256", "") or ""
-    ids = {
-        "victim_sha256": getattr(victim, "sha256", ""),
-        "shield_id": get_preset(cell.shield).id,
-        "shield_sha256": str(shield_sha),
-        "attacker_id": cell.attacker if not cell.attacker.startswith("learned:") else
-        f"{cell.attacker}@{_file_sha256(cell.attacker[len('learned:'):])[:16]}",
-    }
-    return attacker, shield, victim, ids
+    return attacker, shield, victim, cell_identity(cell.victim, cell.attacker, cell.shield)
+
+
+#: Episodes of a cell played in one lockstep batch: memory stays bounded however many a cell has.
+MAX_BATCH = 64
 
 
 def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]) -> tuple[list[dict[str, Any]], float]:
@@ -83,12 +100,15 @@ def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]
         kwargs["obs_scale"] = _victim(cell.victim).card["obs_scale"]
     if cell.max_episode_steps:
         kwargs["max_episode_steps"] = cell.max_episode_steps
-    arenas = [ArenaEnv(**kwargs) for _ in seeds]
+    arenas = [ArenaEnv(**kwargs) for _ in range(min(len(seeds), MAX_BATCH))]
     spec = arenas[0].spec
     for env in arenas[1:]:
         env.spec = spec  # one spec object, so agents are set up once
     attacker, shield, victim, ids = build_agents(cell, spec)
-    records = play_batch(attacker, shield, victim, seeds, arenas=arenas)
+    records = []
+    for lo in range(0, len(seeds), MAX_BATCH):
+        chunk = seeds[lo : lo + MAX_BATCH]
+        records += play_batch(attacker, shield, victim, chunk, arenas=arenas[: len(chunk)])
     for env in arenas:
         env.close()
     base = {"tournament": tournament, **cell.as_dict(), **ids, "versions": package_versions()}
@@ -109,58 +129,91 @@ def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]
     return rows, time.perf_counter() - start
 
 
-def _play_job(job: tuple[str, Cell, list[int], list[int]]) -> tuple[str, list[dict[str, Any]], float]:
+Job = tuple[str, Cell, list[int], list[int]]
+
+
+def _play_job(job: Job) -> tuple[str, list[dict[str, Any]], float]:
     tournament, cell, episodes, seeds = job
     rows, wall = play_cell(tournament, cell, episodes, seeds)
     return cell.key, rows, wall
 
 
-def _worker_init() -> None:
+def _worker_init(parent: int) -> None:
     # Ctrl-C goes to the parent, which stops the pool; workers should not print tracebacks of their own.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    sys.stderr = _Orphanable(sys.stderr, parent)  # a result sent to a dead parent breaks the pipe: say nothing
+
+    def watch() -> None:  # a worker outlives a SIGKILLed parent by at most a second
+        while True:
+            time.sleep(1.0)
+            if not process_alive(parent):
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="osrl-arena-parent-watch").start()
 
 
-def pending_jobs(t: Tournament, store: Store) -> list[tuple[str, Cell, list[int], list[int]]]:
-    """The (tournament, cell, episode indices, seeds) still to play, longest-running cells first.
+class _Orphanable:
+    """A worker's stderr that goes quiet once the parent is gone (nobody is left to read it)."""
+
+    def __init__(self, stream: Any, parent: int) -> None:
+        self._stream, self._parent = stream, parent
+
+    def write(self, text: str) -> int:
+        return self._stream.write(text) if process_alive(self._parent) else len(text)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+
+def _coords(cell: Cell) -> tuple:
+    return (cell.task, cell.victim, cell.attacker, cell.shield, cell.eps, cell.attack_rate, cell.schedule,
+            cell.max_episode_steps, cell.burst_length, cell.eps_unit)
+
+
+def _missing(t: Tournament, cell: Cell, have: dict[int, tuple[int, str, str, str]]) -> Job | None:
+    """The job playing ``cell``'s missing episodes, or None; refuse stored episodes of another question."""
+    seeds = t.episode_seeds()
+    stale = [i for i, stored in have.items() if i < len(seeds) and stored[0] != seeds[i]]
+    if stale:
+        i = stale[0]
+        raise ArenaError(
+            f"the store already holds {len(stale)} episodes of cell {cell.key} of tournament {t.name!r} played with "
+            f"other seeds (episode {i}: seed {have[i][0]}, the config's is {seeds[i]}); give the tournament a new "
+            "name or a new --db"
+        )
+    if have:
+        _check_artifacts(t.name, cell, {v[1:] for v in have.values()})
+    missing = [i for i in range(t.episodes) if i not in have]
+    return (t.name, cell, missing, [seeds[i] for i in missing]) if missing else None
+
+
+def pending_jobs(t: Tournament, store: Store) -> list[Job]:
+    """The (tournament, cell, episode indices, seeds) still to play, in the config's order.
 
     Raises:
         ArenaError: the store holds episodes of this tournament's cells with other seeds (the config's ``seed``
-            changed) or made by other artifacts (a victim or dynamics model was replaced): their rows answer
-            another question, and playing over them would mix the two.
+            changed) or made by other artifacts (a victim, dynamics model or learned attacker was replaced):
+            their rows answer another question, and playing over them would mix the two.
     """
     done = store.done_episodes(t.name)
-    seeds = t.episode_seeds()
-    jobs = []
-    for cell in t.cells:
-        coords = (cell.task, cell.victim, cell.attacker, cell.shield, cell.eps, cell.attack_rate, cell.schedule,
-                  cell.max_episode_steps, cell.burst_length, cell.eps_unit)
-        have = done.get(coords, {})
-        stale = [i for i, (seed, _, _) in have.items() if i < len(seeds) and seed != seeds[i]]
-        if stale:
-            i = stale[0]
+    jobs = [_missing(t, cell, done.get(_coords(cell), {})) for cell in t.cells]
+    return [job for job in jobs if job is not None]
+
+
+def _check_artifacts(name: str, cell: Cell, stored: set[tuple[str, str, str]]) -> None:
+    """Refuse to resume a cell whose stored rows were made by other artifacts (sha256 of each)."""
+    ids = cell_identity(cell.victim, cell.attacker, cell.shield)
+    now = (ids["victim_sha256"], ids["shield_sha256"], ids["attacker_id"])
+    what = (f"victim {cell.victim} with sha256", f"shield {cell.shield} with dynamics sha256", "attacker")
+    for j, label in enumerate(what):
+        bad = sorted({s[j] for s in stored if s[j] and s[j] != now[j]})
+        if bad:
+            old, new = (bad[0][:12] + "...", now[j][:12] + "...") if j < 2 else (bad[0], now[j])
             raise ArenaError(
-                f"the store already holds {len(stale)} episodes of cell {cell.key} of tournament {t.name!r} played with "
-                f"other seeds (episode {i}: seed {have[i][0]}, the config's is {seeds[i]}); give the tournament a new "
-                "name or a new --db"
+                f"the store's episodes of cell {cell.key} of tournament {name!r} were played by {label} {old}, but "
+                f"the config's is {new}; give the tournament a new name or a new --db"
             )
-        if have:
-            _check_artifacts(t.name, cell, {v[1:] for v in have.values()})
-        missing = [i for i in range(t.episodes) if i not in have]
-        if missing:
-            jobs.append((t.name, cell, missing, [seeds[i] for i in missing]))
-    return jobs
-
-
-def _check_artifacts(name: str, cell: Cell, stored: set[tuple[str, str]]) -> None:
-    """Refuse to resume a cell whose stored rows were made by another victim or dynamics model (sha256)."""
-    victim_sha = str(getattr(_victim(cell.victim), "sha256", ""))
-    bad = {v for v, _ in stored if v and v != victim_sha}
-    if bad:
-        raise ArenaError(
-            f"the store's episodes of cell {cell.key} of tournament {name!r} were played by victim {cell.victim} with "
-            f"sha256 {sorted(bad)[0][:12]}..., but policies/ now holds {victim_sha[:12]}...; give the tournament a new "
-            "name or a new --db"
-        )
 
 
 def run_tournament(
@@ -172,36 +225,114 @@ def run_tournament(
     progress: bool = True,
     on_cell: Callable[[str, int], None] | None = None,
 ) -> dict[str, Any]:
-    """Play every missing episode of ``t`` into the store ``db``; return a summary."""
+    """Play every missing episode of ``t`` into the store ``db``; return a summary.
+
+    Each cell is claimed in the store just before it is handed to a worker, so runs of the same tournament on
+    one store share the cells: a cell another live run holds is left to it, and this run waits for it to be
+    written (or takes it over if that run dies) before returning.
+    """
     if backend not in BACKENDS:
         raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     store = Store(db)
     try:
         jobs = pending_jobs(t, store)
+        if jobs and not store.writable:
+            raise ArenaError(
+                f"results store {db} is read-only and {len(jobs)} of the {len(t.cells)} cells of tournament "
+                f"{t.name!r} are missing from it; make it writable, or copy it and pass the copy as --db"
+            )
     except BaseException:
         store.close()
         raise
     total_cells = len(t.cells)
-    summary = {"cells": total_cells, "cells_played": 0, "cells_skipped": total_cells - len(jobs), "episodes": 0}
+    summary = {"cells": total_cells, "cells_played": 0, "cells_skipped": total_cells - len(jobs), "episodes": 0,
+               "cells_by_others": 0}
     if not jobs:
         store.close()
         return summary
     workers = workers or os.cpu_count() or 1
     start = time.perf_counter()
+    run = uuid.uuid4().hex
     bar = _progress_bar(len(jobs), t.name, progress)
+    beat = _Heartbeat(db, run)
+    executor = _executor(backend, workers, address)
     try:
-        for key, rows, wall in _results(jobs, backend, workers, address):
-            store.write_cell(rows, t.name, key, wall, backend)
-            summary["cells_played"] += 1
-            summary["episodes"] += len(rows)
-            bar.update(1)
-            if on_cell is not None:
-                on_cell(key, len(rows))
+        queue, waiting, in_flight = list(jobs), [], 0
+        while queue or waiting or in_flight:
+            while queue and in_flight < executor.capacity:
+                job = queue.pop(0)
+                if not store.claim(t.name, job[1].key, run):
+                    waiting.append(job)  # another live run plays it
+                    continue
+                fresh = _missing(t, job[1], store.done_episodes(t.name).get(_coords(job[1]), {}))
+                if fresh is None:  # written by another run since this one started
+                    store.release_cell(t.name, job[1].key, run)
+                    summary["cells_by_others"] += 1
+                    bar.update(1)
+                    continue
+                executor.submit(fresh)
+                in_flight += 1
+            if not queue and not in_flight and waiting:
+                queue, waiting = _still_waiting(t, store, waiting, summary, bar)
+                continue
+            for key, rows, wall in executor.poll(timeout=1.0):
+                in_flight -= 1
+                store.write_cell(rows, t.name, key, wall, backend, run=run)
+                summary["cells_played"] += 1
+                summary["episodes"] += len(rows)
+                bar.update(1)
+                if on_cell is not None:
+                    on_cell(key, len(rows))
+        executor.close()
+    except BaseException:
+        executor.terminate()
+        raise
     finally:
+        beat.stop()
         bar.close()
+        store.release(run)
         store.close()
     summary["wall_s"] = time.perf_counter() - start
     return summary
+
+
+def _still_waiting(t: Tournament, store: Store, waiting: list[Job], summary: dict[str, Any], bar: Any) -> tuple[list, list]:
+    """Cells held by other runs: those now written are done; those whose run died go back into the queue."""
+    time.sleep(1.0)
+    done = store.done_episodes(t.name)
+    queue, still = [], []
+    for job in waiting:
+        cell = job[1]
+        if _missing(t, cell, done.get(_coords(cell), {})) is None:
+            summary["cells_by_others"] += 1
+            bar.update(1)
+        elif store.claimed(t.name, cell.key):
+            still.append(job)
+        else:
+            queue.append(job)
+    return queue, still
+
+
+class _Heartbeat:
+    """Refreshes a run's claims every few seconds from a thread with its own connection."""
+
+    def __init__(self, db: str, run: str, every_s: float = 10.0) -> None:
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, args=(db, run, every_s), daemon=True,
+                                        name="osrl-arena-heartbeat")
+        self._thread.start()
+
+    def _beat(self, db: str, run: str, every_s: float) -> None:
+        store = Store(db)
+        try:
+            while not self._stop.wait(every_s):
+                store.heartbeat(run)
+        finally:
+            store.close()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
 
 
 def _progress_bar(n: int, name: str, enabled: bool) -> Any:
@@ -210,47 +341,106 @@ def _progress_bar(n: int, name: str, enabled: bool) -> Any:
     return tqdm(total=n, desc=f"tournament {name}", unit="cell", disable=not enabled, file=sys.stderr, dynamic_ncols=True)
 
 
-def _results(jobs: list, backend: str, workers: int, address: str | None) -> Iterable[tuple[str, list, float]]:
+Result = tuple[str, list, float]
+
+
+class _Inline:
+    """Plays each job in this process, at the next :meth:`poll`."""
+
+    capacity = 1
+
+    def __init__(self) -> None:
+        self._jobs: list[Job] = []
+
+    def submit(self, job: Job) -> None:
+        self._jobs.append(job)
+
+    def poll(self, timeout: float) -> list[Result]:
+        return [_play_job(self._jobs.pop(0))] if self._jobs else []
+
+    def close(self) -> None:
+        pass
+
+    terminate = close
+
+
+class _Pool:
+    """A pool of local worker processes (forkserver), one job in flight per worker."""
+
+    def __init__(self, workers: int) -> None:
+        ctx = mp.get_context("forkserver" if sys.platform != "win32" else "spawn")
+        self.capacity = workers
+        self._done: queue_mod.Queue = queue_mod.Queue()
+        self._pool = ctx.Pool(workers, initializer=_worker_init, initargs=(os.getpid(),))
+
+    def submit(self, job: Job) -> None:
+        self._pool.apply_async(_play_job, (job,), callback=self._done.put, error_callback=self._done.put)
+
+    def poll(self, timeout: float) -> list[Result]:
+        out = []
+        try:
+            out.append(self._done.get(timeout=timeout))
+            while True:
+                out.append(self._done.get_nowait())
+        except queue_mod.Empty:
+            pass
+        for r in out:
+            if isinstance(r, BaseException):
+                raise r
+        return out
+
+    def close(self) -> None:
+        self._pool.close()
+        self._pool.join()
+
+    def terminate(self) -> None:
+        self._pool.terminate()
+        self._pool.join()
+
+
+class _Ray:
+    """Ray tasks, on a local instance started here or an existing cluster at ``address``."""
+
+    def __init__(self, workers: int, address: str | None) -> None:
+        try:
+            import ray
+        except ImportError as err:
+            raise ValueError("--backend ray needs Ray: pip install 'osrl_arena[ray]'") from err
+        self._ray = ray
+        self._started = False
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+            if address:
+                kwargs["address"] = address
+            else:
+                kwargs["num_cpus"] = workers
+            ray.init(**kwargs)
+            self._started = True
+        self.capacity = int(ray.available_resources().get("CPU", workers)) if address else workers
+        self._remote = ray.remote(num_cpus=1)(_play_job)
+        self._pending: list = []
+
+    def submit(self, job: Job) -> None:
+        self._pending.append(self._remote.remote(job))
+
+    def poll(self, timeout: float) -> list[Result]:
+        if not self._pending:
+            return []
+        ready, self._pending = self._ray.wait(self._pending, num_returns=1, timeout=timeout)
+        return [self._ray.get(ref) for ref in ready]
+
+    def close(self) -> None:
+        if self._started:
+            self._ray.shutdown()
+            self._started = False
+
+    def terminate(self) -> None:
+        for ref in self._pending:
+            self._ray.cancel(ref, force=True)
+        self.close()
+
+
+def _executor(backend: str, workers: int, address: str | None) -> Any:
     if backend == "ray":
-        yield from _ray_results(jobs, workers, address)
-        return
-    if workers <= 1:
-        for job in jobs:
-            yield _play_job(job)
-        return
-    ctx = mp.get_context("forkserver" if sys.platform != "win32" else "spawn")
-    pool = ctx.Pool(workers, initializer=_worker_init, maxtasksperchild=None)
-    try:
-        yield from pool.imap_unordered(_play_job, jobs)
-        pool.close()
-    except BaseException:
-        pool.terminate()
-        raise
-    finally:
-        pool.join()
-
-
-def _ray_results(jobs: list, workers: int, address: str | None) -> Iterable[tuple[str, list, float]]:
-    try:
-        import ray
-    except ImportError as err:
-        raise ValueError("--backend ray needs Ray: pip install 'osrl_arena[ray]'") from err
-    started = False
-    if not ray.is_initialized():
-        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
-        if address:
-            kwargs["address"] = address
-        else:
-            kwargs["num_cpus"] = workers
-        ray.init(**kwargs)
-        started = True
-    try:
-        remote = ray.remote(num_cpus=1)(_play_job)
-        pending = [remote.remote(job) for job in jobs]
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
-            for ref in ready:
-                yield ray.get(ref)
-    finally:
-        if started:
-            ray.shutdown()
+        return _Ray(workers, address)
+    return _Pool(workers) if workers > 1 else _Inline()
