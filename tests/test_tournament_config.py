@@ -108,3 +108,73 @@ def test_eps_unit_is_a_coordinate_and_needs_the_victims_scale():
         parse(_with(eps_unit="scale"))
     with pytest.raises(ConfigError, match=r"block\[0\].eps_unit: expected one of raw, scale"):
         parse(_with(eps_unit="std"))
+
+
+@pytest.mark.parametrize(
+    "block,field,why",
+    [
+        (dict(burst_length=float("nan")), "block[0].burst_length", "finite"),
+        (dict(burst_length=float("inf")), "block[0].burst_length", "finite"),
+        (dict(eps=[0.3, float("inf")]), "block[0].eps[1]", "finite"),
+        (dict(eps=[float("nan")]), "block[0].eps[0]", "finite"),
+        (dict(attack_rates=[float("nan")]), "block[0].attack_rates[0]", "in \\[0, 1\\]"),
+        (dict(max_episode_steps=0), "block[0].max_episode_steps", ">= 1"),
+        (dict(max_episode_steps=-5), "block[0].max_episode_steps", ">= 1"),
+        (dict(max_episode_steps=2.5), "block[0].max_episode_steps", "integer"),
+    ],
+)
+def test_values_that_cannot_be_played_or_stored_are_refused(block, field, why):
+    """NaN burst lengths once attacked one step in 34 and repeated rows; inf eps wrote rows, then failed."""
+    with pytest.raises(ConfigError, match=why) as err:
+        parse(_with(**block))
+    assert str(err.value).startswith(field)
+
+
+@pytest.mark.parametrize(
+    "top,field",
+    [
+        ({"seed": 10**14}, "seed"),  # episode seeds past 63 bits: OverflowError after playing, before
+        ({"seed": -1}, "seed"),
+        ({"episodes": 100_001}, "episodes"),  # would reuse the next seed's episode seeds
+        ({"block": []}, "block"),  # an empty grid played nothing with exit 0
+    ],
+)
+def test_seeds_episodes_and_empty_grids_are_refused(top, field):
+    with pytest.raises(ConfigError) as err:
+        parse({**GOOD, **top})
+    assert str(err.value).startswith(field)
+
+
+def test_the_largest_seed_still_fits_the_store():
+    from osrl_arena.tournament.config import MAX_SEED, SEED_STRIDE
+
+    top = (MAX_SEED - GOOD["episodes"]) // SEED_STRIDE
+    assert max(parse({**GOOD, "seed": top}).episode_seeds()) <= MAX_SEED
+    with pytest.raises(ConfigError, match="63 bits"):
+        parse({**GOOD, "seed": top + 1})
+
+
+def test_a_large_grid_is_announced_with_its_count():
+    assert "2 cells x 100000 episodes = 200000 episodes" in parse({**GOOD, "episodes": 100_000}).size_warning()
+    assert parse(GOOD).size_warning() is None
+    big = parse(_with(eps=[0.1 * i for i in range(1, 11)], attack_rates=[0.1 * i for i in range(1, 11)]))
+    assert big.size_warning() is None  # 101 cells x 2 episodes: ordinary
+
+
+@pytest.mark.parametrize("make", ["garbage", "directory", "other-task"])
+def test_learned_attacker_files_are_loaded_and_checked_before_any_row(make, tmp_path):
+    from pathlib import Path
+
+    if make == "garbage":
+        path = tmp_path / "a.zip"
+        path.write_bytes(b"PK\x03\x04 not really a zip")
+    elif make == "directory":
+        path = tmp_path / "dir.zip"
+        path.mkdir()
+    else:  # the Hopper attacker on an InvertedPendulum block
+        path = Path(__file__).resolve().parents[1] / "policies" / "attacker-ddpg-hopper-eps0.03.zip"
+    with pytest.raises(ConfigError) as err:
+        parse(_with(attackers=[f"learned:{path}"], attack_rates=[1.0]))
+    assert str(err.value).startswith("block[0].attackers[0]") and "\n" not in str(err.value)
+    if make == "other-task":
+        assert "InvertedPendulum" in str(err.value)

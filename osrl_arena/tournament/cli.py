@@ -40,12 +40,16 @@ def _tournament(args: argparse.Namespace) -> int:
         raise ValueError("--address joins a Ray cluster: use it with --backend ray")
     t = load(args.config, args.preset)
     print(f"tournament {t.name}: {len(t.cells)} cells x {t.episodes} episodes ({t.source})", file=sys.stderr)
+    if t.size_warning():
+        print(t.size_warning(), file=sys.stderr)
     summary = run_tournament(t, args.db, backend=args.backend, workers=args.workers, address=args.address,
                              progress=not args.no_progress)
     wall = summary.get("wall_s")
     print(
         f"played {summary['cells_played']} cells ({summary['episodes']} episodes), "
-        f"{summary['cells_skipped']} already in {args.db}" + (f", in {wall:.1f} s" if wall else ""),
+        f"{summary['cells_skipped']} already in {args.db}"
+        + (f", {summary['cells_by_others']} by another run on it" if summary.get("cells_by_others") else "")
+        + (f", in {wall:.1f} s" if wall else ""),
         file=sys.stderr,
     )
     if args.leaderboard:

@@ -27,6 +27,7 @@ Everything is validated before any episode runs; each error names its field.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import asdict, dataclass
 from importlib import resources
@@ -38,6 +39,11 @@ from osrl_arena.env.threat import SCHEDULES
 from osrl_arena.errors import ArenaError, ConfigError
 
 PRESETS = ("quick", "paper")
+#: Episode i of every cell has seed SEED_STRIDE * seed + i; seeds are stored as SQLite's 63-bit integers.
+SEED_STRIDE = 100_000
+MAX_SEED = 2**63 - 1
+#: Grids of more episodes than this get a warning with the count before they start.
+LARGE_GRID = 100_000
 _TOP = {"name": str, "episodes": int, "seed": int, "block": list, "description": str}
 _BLOCK = {
     "task": str,
@@ -92,7 +98,15 @@ class Tournament:
     source: str = ""
 
     def episode_seeds(self) -> list[int]:
-        return [100_000 * self.seed + i for i in range(self.episodes)]
+        return [SEED_STRIDE * self.seed + i for i in range(self.episodes)]
+
+    def size_warning(self) -> str | None:
+        """A line to print before a grid this large starts (``None`` for one of ordinary size)."""
+        total = len(self.cells) * self.episodes
+        if total <= LARGE_GRID:
+            return None
+        return (f"warning: tournament {self.name} has {len(self.cells)} cells x {self.episodes} episodes = {total} "
+                "episodes; at a few seconds an episode that is days of CPU time (Ctrl-C keeps what is played)")
 
 
 def _type_name(kind: Any) -> str:
@@ -118,17 +132,19 @@ def _str_list(field: str, values: list[Any]) -> list[str]:
     return list(values)
 
 
+def _number(field: str, v: Any, lo: float, hi: float | None) -> float:
+    """A finite number in [lo, hi] (NaN and infinities refused: they cannot be a store's key)."""
+    _check_type(field, v, (int, float))
+    if not (math.isfinite(v) and v >= lo and (hi is None or v <= hi)):
+        rng = f"a finite number >= {lo:g}" if hi is None else f"a number in [{lo:g}, {hi:g}]"
+        raise ConfigError(f"{field}: expected {rng}, got {v!r}")
+    return float(v)
+
+
 def _num_list(field: str, values: list[Any], lo: float, hi: float | None) -> list[float]:
     if not values:
         raise ConfigError(f"{field}: expected a non-empty list, got []")
-    out = []
-    for i, v in enumerate(values):
-        _check_type(f"{field}[{i}]", v, (int, float))
-        if not (v >= lo and (hi is None or v <= hi)) or v != v:
-            rng = f">= {lo:g}" if hi is None else f"in [{lo:g}, {hi:g}]"
-            raise ConfigError(f"{field}[{i}]: expected a number {rng}, got {v!r}")
-        out.append(float(v))
-    return out
+    return [_number(f"{field}[{i}]", v, lo, hi) for i, v in enumerate(values)]
 
 
 def _check_victim(field: str, name: str, task: str, eps_unit: str = "raw") -> None:
@@ -153,13 +169,14 @@ def _check_victim(field: str, name: str, task: str, eps_unit: str = "raw") -> No
         )
 
 
-def _check_attacker(field: str, name: str) -> None:
+def _check_attacker(field: str, name: str, task: str) -> None:
     from osrl_arena.attacks.registry import ATTACKER_NAMES
 
     if name.startswith("learned:"):
         path = Path(name[len("learned:") :])
-        if not path.exists():
-            raise ConfigError(f"{field}: learned attacker file {str(path)!r} does not exist")
+        if not path.is_file():
+            raise ConfigError(f"{field}: learned attacker file {str(path)!r} does not exist (or is not a file)")
+        _check_learned(field, str(path), task)
         return
     if name not in ATTACKER_NAMES:
         import difflib
@@ -167,6 +184,22 @@ def _check_attacker(field: str, name: str) -> None:
         close = difflib.get_close_matches(name, ATTACKER_NAMES, n=3, cutoff=0.5)
         hint = f"; did you mean {', '.join(close)}?" if close else ""
         raise ConfigError(f"{field}: unknown attacker {name!r}: expected one of {', '.join(ATTACKER_NAMES)}{hint}")
+
+
+def _check_learned(field: str, path: str, task: str) -> None:
+    """Load a learned attacker (tensors only) and check it against the task's attacker role, before any row."""
+    from osrl_arena.attacks.learned import LearnedAttacker
+    from osrl_arena.env.arena import ArenaEnv
+
+    try:
+        attacker = LearnedAttacker(path)
+        arena = ArenaEnv(task=task, eps=0.0)
+        try:
+            attacker.setup(arena.spec)
+        finally:
+            arena.close()
+    except (ArenaError, FileNotFoundError) as err:
+        raise ConfigError(f"{field}: {err}") from err
 
 
 def _check_shield(field: str, preset: str, victim: str) -> None:
@@ -192,8 +225,17 @@ def parse(data: dict[str, Any], source: str = "", check_artifacts: bool = True) 
         if key not in data:
             raise ConfigError(f"{key}: required field missing")
     episodes = data.get("episodes", 10)
-    if episodes < 1:
-        raise ConfigError(f"episodes: expected an integer >= 1, got {episodes}")
+    if not 1 <= episodes <= SEED_STRIDE:
+        raise ConfigError(f"episodes: expected an integer in [1, {SEED_STRIDE}] (per cell), got {episodes}")
+    seed = data.get("seed", 0)
+    top = (MAX_SEED - episodes) // SEED_STRIDE
+    if not 0 <= seed <= top:
+        raise ConfigError(
+            f"seed: expected an integer in [0, {top}] (episode i has seed {SEED_STRIDE} * seed + i, which must fit "
+            f"in 63 bits), got {seed}"
+        )
+    if not data["block"]:
+        raise ConfigError("block: expected at least one [[block]] table, got none (an empty grid plays nothing)")
     cells: dict[str, Cell] = {}
     for b, block in enumerate(data["block"]):
         where = f"block[{b}]"
@@ -240,16 +282,15 @@ def parse(data: dict[str, Any], source: str = "", check_artifacts: bool = True) 
             if s not in SCHEDULES:
                 raise ConfigError(f"{where}.schedules[{i}]: unknown schedule {s!r}; expected one of {', '.join(SCHEDULES)}")
         max_steps = block.get("max_episode_steps", 0)
-        if max_steps < 0:
-            raise ConfigError(f"{where}.max_episode_steps: expected an integer >= 1, got {max_steps}")
+        if "max_episode_steps" in block and max_steps < 1:
+            raise ConfigError(f"{where}.max_episode_steps: expected an integer >= 1 (or leave it out for the "
+                              f"task's own limit), got {max_steps}")
         eps_unit = block.get("eps_unit", "raw")
         if eps_unit not in EPS_UNITS:
             raise ConfigError(f"{where}.eps_unit: expected one of {', '.join(EPS_UNITS)}, got {eps_unit!r}")
-        burst = float(block.get("burst_length", 10.0))
-        if burst < 1:
-            raise ConfigError(f"{where}.burst_length: expected a number >= 1, got {burst}")
+        burst = _number(f"{where}.burst_length", block.get("burst_length", 10.0), 1.0, None)
         for i, a in enumerate(attackers):
-            _check_attacker(f"{where}.attackers[{i}]", a)
+            _check_attacker(f"{where}.attackers[{i}]", a, task)
         if check_artifacts:
             for i, (v, s) in enumerate(pairs):
                 field = f"{where}.defenders[{i}]" if "defenders" in block else f"{where}.victims"
@@ -266,9 +307,7 @@ def parse(data: dict[str, Any], source: str = "", check_artifacts: bool = True) 
                                 schedules[0] if clean else sched, max_steps, burst, eps_unit,
                             )
                             cells.setdefault(cell.key, cell)
-    return Tournament(
-        name=data["name"], episodes=episodes, seed=data.get("seed", 0), cells=tuple(cells.values()), source=source
-    )
+    return Tournament(name=data["name"], episodes=episodes, seed=seed, cells=tuple(cells.values()), source=source)
 
 
 def load(source: str | Path | None = None, preset: str | None = None, check_artifacts: bool = True) -> Tournament:
