@@ -2,8 +2,9 @@
 
 Each area of the package registers its subcommands through a ``register(subparsers)`` function in its own
 ``cli.py`` module (listed in ``_AREAS``), so this file only dispatches. A subcommand is a function
-``run(args) -> int``; user errors (:class:`osrl_arena.errors.ArenaError`, ``ValueError``) become one line on
-stderr and exit code 2.
+``run(args) -> int``; user errors (:class:`osrl_arena.errors.ArenaError`, ``ValueError``, and ``OSError`` such
+as a missing file or a folder given for a file) become one line on stderr, naming the subcommand, and exit
+code 2. SIGTERM stops a command as Ctrl-C does (what is already saved stays; exit 143, Ctrl-C 130).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 
 _AREAS = (
@@ -37,6 +39,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command is, so that it unwinds (and cleans up) as on Ctrl-C."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     # One torch thread per process: on 2 cores, batch-1 MLP calls are slower with more (measured).
     import torch
@@ -47,14 +57,21 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "run", None):
         parser.print_help()
         return 2
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args.run(args) or 0)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"osrl-arena {args.command}: error: {err}", file=sys.stderr)
+    except (ValueError, OSError) as err:
+        message = " ".join(str(err).split())  # one line, whatever the library put in it
+        print(f"osrl-arena {args.command}: error: {message}", file=sys.stderr)
         return 2
+    except Terminated:
+        print(f"osrl-arena {args.command}: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print(f"osrl-arena {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":
