@@ -8,7 +8,7 @@ All four play the same match — FGSM (critic objective) + an OSRL shield with t
 * raw:     Gymnasium stepping with a constant action (the limit: no agents at all);
 * naive:   one env, a per-step Python loop calling torch on a batch of one for each agent, no arena;
 * AEC:     ``osrl_arena.play_episode`` through the PettingZoo AEC env, one env;
-* batched: ``osrl_arena.tournament.engine.play_batch``, ``--envs`` envs in lockstep, one agent call per role.
+* batched: ``osrl_arena.env.batch.play_batch``, ``--envs`` envs in lockstep, one agent call per role.
 
 Episodes are fixed-length (``terminate_when_unhealthy=False``), so resets do not dominate. Targets on
 Hopper-v5: batched >= 0.5x raw and >= 5x naive.
@@ -30,7 +30,7 @@ from osrl_arena.attacks import make_attacker
 from osrl_arena.dynamics.models import MLPDynamics
 from osrl_arena.env.arena import ArenaEnv
 from osrl_arena.shields.osrl import OSRLShield
-from osrl_arena.tournament.engine import play_batch
+from osrl_arena.env.batch import play_batch
 from osrl_arena.victims import load_victim
 
 

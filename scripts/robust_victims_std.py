@@ -15,7 +15,7 @@ import numpy as np
 from osrl_arena import NoAttack, Passthrough, UniformNoise
 from osrl_arena.attacks import make_attacker
 from osrl_arena.env import estimate_obs_std
-from osrl_arena.tournament.engine import play_batch
+from osrl_arena.env.batch import play_batch
 from osrl_arena.victims import load_victim
 
 

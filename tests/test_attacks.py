@@ -553,7 +553,7 @@ def test_shield_aware_is_never_detected_by_the_real_osrl_shield(norm):
 @pytest.mark.parametrize("name", ["pgd-critic", "shield-aware", "timed-action"])
 def test_lockstep_engine_gives_the_records_of_single_episodes(name):
     from osrl_arena.env.play import play_episode
-    from osrl_arena.tournament.engine import play_batch
+    from osrl_arena.env.batch import play_batch
 
     task = "InvertedPendulum-v5"
     shield = _fit_linear_shield(task, "eps/2", "linf")

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from osrl_arena import Passthrough
-from osrl_arena.tournament.engine import play_batch
+from osrl_arena.env.batch import play_batch
 
 TASK, VICTIM, EPS, RATE = "Reacher-v5", "ddpg-reacher", 1.5, 0.25
 

@@ -7,7 +7,7 @@ import torch
 
 from osrl_arena import ConstantVictim, NoAttack, Passthrough, RandomVictim, UniformNoise, play_episode
 from osrl_arena.env.play import MIN_ROWS
-from osrl_arena.tournament.engine import play_batch
+from osrl_arena.env.batch import play_batch
 
 SEEDS = [11, 3, 7, 25, 1]
 KW = dict(task="InvertedPendulum-v5", eps=0.3, attack_rate=0.5, max_episode_steps=150)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from osrl_arena import NoAttack, Passthrough
-from osrl_arena.tournament.engine import play_batch
+from osrl_arena.env.batch import play_batch
 
 VICTIM = "ddpg-invertedpendulum"
 

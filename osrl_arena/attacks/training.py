@@ -267,7 +267,7 @@ def victim_returns(
         float64 array of shape ``(episodes,)``.
     """
     from osrl_arena.env.arena import ArenaEnv
-    from osrl_arena.tournament.engine import play_batch
+    from osrl_arena.env.batch import play_batch
 
     arenas = [ArenaEnv(task=str(cfg.task), **cfg.arena_kwargs()) for _ in range(episodes)]
     for env in arenas[1:]:

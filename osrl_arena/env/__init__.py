@@ -10,3 +10,7 @@ from osrl_arena.env.play import EpisodeRecord, estimate_obs_std, play_episode, r
 from osrl_arena.env.role import RoleEnv, role_env  # noqa: E402
 
 __all__ += ["EpisodeRecord", "estimate_obs_std", "play_episode", "role_seeds", "RoleEnv", "role_env"]
+
+from osrl_arena.env.batch import play_batch  # noqa: E402
+
+__all__ += ["play_batch"]

@@ -49,8 +49,8 @@ def act_rows(agent: Any, obs: np.ndarray) -> np.ndarray:
 def role_seeds(seed: int) -> dict[str, int]:
     """The seeds of one episode: the env's and one per agent, all derived from the episode seed.
 
-    The batched tournament engine uses the same derivation, so an episode gives the same result played
-    alone through the AEC env or among many in lockstep.
+    The batched engine (:func:`osrl_arena.env.batch.play_batch`) uses the same derivation, so an episode gives
+    the same result played alone through the AEC env or among many in lockstep.
     """
     children = np.random.SeedSequence(int(seed)).spawn(1 + len(ROLES))
     names = ("env", *ROLES)

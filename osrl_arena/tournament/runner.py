@@ -1,7 +1,7 @@
 """Running a tournament: cells to workers (local processes or Ray), rows to the store, resumable.
 
 A cell is the unit of work: one worker plays all of its missing episodes in lockstep with
-:func:`osrl_arena.tournament.engine.play_batch` and returns their rows; the parent writes them in one
+:func:`osrl_arena.env.batch.play_batch` and returns their rows; the parent writes them in one
 transaction. The rows depend only on the config and seeds, never on the backend or the worker.
 """
 
@@ -23,7 +23,7 @@ from typing import Any, Callable
 from osrl_arena.env.arena import ArenaEnv
 from osrl_arena.errors import ArenaError
 from osrl_arena.tournament.config import Cell, Tournament
-from osrl_arena.tournament.engine import play_batch
+from osrl_arena.env.batch import play_batch
 from osrl_arena.tournament.store import Store, process_alive
 
 BACKENDS = ("local", "ray")

@@ -1,4 +1,7 @@
-"""The batched lockstep engine: the episodes of one cell played as N arenas with one agent call per role.
+"""The batched lockstep engine: N episodes played as N arenas with one agent call per role.
+
+The episode driver of tournaments (one cell's episodes at a time) and of attacker training's evaluation;
+it needs only the arena and the agent protocol, so it lives in ``env``.
 
 Each step, the attacker acts on the (n_envs, N + 3) batch of attacker observations at once (its gradients
 batched across envs), then the shield on the shield observations, then the victim; each arena then takes
