@@ -89,7 +89,7 @@ def test_unused_huge_entry_is_never_read(junk_zip: Path, opened: list[str]) -> N
 
 
 def test_slimming_drops_an_unused_huge_entry_unread(junk_zip: Path, opened: list[str]) -> None:
-    slim = sb3._slim_zip(sb3._read_artifact(junk_zip))  # what ship-victim / ship-attacker write
+    slim = sb3.slim_zip(sb3.read_artifact(junk_zip))  # what ship-victim / ship-attacker write
     assert "junk.bin" not in opened
     names = zipfile.ZipFile(io.BytesIO(slim)).namelist()
     assert "junk.bin" not in names and {"data", "policy.pth", "actor.optimizer.pth"} <= set(names)

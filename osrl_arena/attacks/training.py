@@ -561,8 +561,8 @@ def ship_attacker(
     cfg_file = run / "config.json"
     if not cfg_file.is_file():
         raise FileNotFoundError(f"expected {cfg_file} (a run folder of train-attacker), but there is none")
-    if not sb3._NAME_RE.match(name):
-        raise ValueError(f"name must match {sb3._NAME_RE.pattern} (e.g. attacker-ddpg-hopper), got {name!r}")
+    if not sb3.NAME_RE.match(name):
+        raise ValueError(f"name must match {sb3.NAME_RE.pattern} (e.g. attacker-ddpg-hopper), got {name!r}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     config = json.loads(cfg_file.read_text())
@@ -574,10 +574,10 @@ def ship_attacker(
         raise ArtifactError(f"{name} is already shipped in {folder}; pick another name or pass overwrite")
 
     victim, shield = _agents(cfg)
-    original = sb3._read_artifact(model_zip)
-    slim = sb3._slim_zip(original)
-    art = sb3._read_artifact(zip_out, slim)
-    spaces = sb3._spaces(art)
+    original = sb3.read_artifact(model_zip)
+    slim = sb3.slim_zip(original)
+    art = sb3.read_artifact(zip_out, slim)
+    spaces = sb3.artifact_spaces(art)
     card: dict[str, Any] = {
         "format": _CARD_FORMAT,
         "name": name,
@@ -590,12 +590,12 @@ def ship_attacker(
     }
     if norm is not None:
         card.update({k: norm[k] for k in ("obs_mean", "obs_var", "clip_obs", "obs_epsilon")})
-    built = sb3._build(art, card, None, None)
+    built = sb3.build_policy(art, card, None, None)
     dyn = getattr(shield, "dynamics", None)
     card.update(
         {
             "activation": built.activation,
-            "net_arch": sb3._compact_arch(built.net_arch),
+            "net_arch": sb3.compact_arch(built.net_arch),
             "victim": victim.name,
             "victim_sha256": victim.sha256,
             "shield": getattr(shield, "name", cfg.shield),
@@ -614,7 +614,7 @@ def ship_attacker(
             "action_shape": list(spaces.act_shape),
             "sha256": art.sha256,
             "zip_bytes": len(slim),
-            "versions": sb3._versions(),
+            "versions": sb3.card_versions(),
             "sb3_artifact_version": original.entries.get("_stable_baselines3_version", b"?").decode(errors="replace"),
             "source": str(model_zip),
             "notes": notes,

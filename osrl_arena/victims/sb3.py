@@ -83,7 +83,8 @@ from osrl_arena.errors import ArtifactError
 VICTIM_CARD_PACKAGES = ("torch", "stable_baselines3", "gymnasium", "mujoco", "numpy")
 
 
-def _versions() -> dict[str, str]:
+def card_versions() -> dict[str, str]:
+    """The package versions a card records (victims here, attackers in :mod:`osrl_arena.attacks.training`)."""
     return package_versions(VICTIM_CARD_PACKAGES)
 
 
@@ -129,7 +130,8 @@ MAX_TEXT_ENTRY_BYTES = 16 * _MiB  # ``data`` (JSON), ``_stable_baselines3_versio
 MAX_READ_BYTES = 512 * _MiB  # all the entries read from one zip together
 MAX_ZIP_FILE_BYTES = 1024 * _MiB  # the zip file itself (it is read whole, to hash it)
 MAX_ZIP_ENTRIES = 10_000  # zipfile parses every entry's header up front; SB3 writes about 7
-_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+"""What a shipped artifact's name must match (victims here, attackers in ``ship_attacker``)."""
 _CARD_FORMAT = "osrl_arena victim card v1"
 
 
@@ -261,7 +263,7 @@ def _read_raw(path: Path) -> bytes:
         raise ArtifactError(f"cannot read {path}: {err}") from err
 
 
-def _read_artifact(path: Path, raw: bytes | None = None) -> _Artifact:
+def read_artifact(path: Path, raw: bytes | None = None) -> _Artifact:
     """Read ``data`` and ``policy.pth`` (and the small entries of ``_KEPT_ENTRIES``) of an SB3 zip; any other
     entry is left compressed, so an unused entry, however large, costs nothing."""
     if raw is None:
@@ -324,7 +326,8 @@ class _Spaces:
     act_high: np.ndarray | None
 
 
-def _spaces(art: _Artifact) -> _Spaces:
+def artifact_spaces(art: _Artifact) -> _Spaces:
+    """Observation and action shapes (and bounds) recorded in an SB3 zip's ``data``."""
     shapes = []
     for key in ("observation_space", "action_space"):
         value = art.data.get(key)
@@ -529,7 +532,8 @@ def _arch(net_arch: Any, second: str) -> dict[str, list[int]]:
     )
 
 
-def _compact_arch(arch: dict[str, list[int]]) -> list[int] | dict[str, list[int]]:
+def compact_arch(arch: dict[str, list[int]]) -> list[int] | dict[str, list[int]]:
+    """``net_arch`` as a card writes it: one list when actor and critic share it."""
     values = list(arch.values())
     return values[0] if values[0] == values[1] else arch
 
@@ -546,10 +550,10 @@ class _Built:
     spaces: _Spaces
 
 
-def _build(art: _Artifact, card: Mapping[str, Any], algo: str | None, act_bounds: tuple[np.ndarray, np.ndarray] | None) -> _Built:
+def build_policy(art: _Artifact, card: Mapping[str, Any], algo: str | None, act_bounds: tuple[np.ndarray, np.ndarray] | None) -> _Built:
     """Rebuild actor, critic/value of ``art`` from the card (may be empty), an explicit algo and the shapes."""
     path, state, data = art.path, art.state, art.data
-    spaces = _spaces(art)
+    spaces = artifact_spaces(art)
     found = _family_of_state(state)
     if found is None:
         raise ArtifactError(
@@ -672,7 +676,7 @@ def _build(art: _Artifact, card: Mapping[str, Any], algo: str | None, act_bounds
         )
     if card.get("net_arch") is not None and _arch(card["net_arch"], second) != arch:
         raise ArtifactError(
-            f"{path}: the card says net_arch {card['net_arch']} but policy.pth holds {_compact_arch(arch)}; "
+            f"{path}: the card says net_arch {card['net_arch']} but policy.pth holds {compact_arch(arch)}; "
             "fix the card or re-ship the victim"
         )
     actor = SB3Actor(normalizer, actor_net, low, high, output)
@@ -828,8 +832,8 @@ def _victim(
     # role view's (history * (N + 3),) to (N,), not the task's (N,) to (M,): LearnedAttacker.setup checks
     # those shapes against the arena instead.
     as_victim = card.get("role", "victim") == "victim"
-    bounds = _check_task(art.path, _spaces(art), task, card.get("task")) if task and as_victim else None
-    built = _build(art, card, algo, bounds)
+    bounds = _check_task(art.path, artifact_spaces(art), task, card.get("task")) if task and as_victim else None
+    built = build_policy(art, card, algo, bounds)
     return SB3Victim(
         built.actor,
         built.critic,
@@ -865,7 +869,7 @@ def _checked_artifact(source: str | os.PathLike[str], trust: bool, algo: str | N
                 f"{path} has sha256 {sha[:16]}..., but its card says {str(expected)[:16]}...: the file was "
                 "modified, truncated or replaced; re-ship it, or pass trust=True (--trust) if you trust it"
             )
-    return _read_artifact(path, raw), card
+    return read_artifact(path, raw), card
 
 
 def load_victim(
@@ -910,7 +914,7 @@ def policy_state(source: str | os.PathLike[str], task: str, trust: bool = False)
             "ship it first (osrl-arena ship-victim) and pass the shipped name"
         )
     art, card = _checked_artifact(path, trust, None)
-    _check_task(art.path, _spaces(art), task, card.get("task"))
+    _check_task(art.path, artifact_spaces(art), task, card.get("task"))
     return dict(art.state)
 
 
@@ -964,14 +968,14 @@ def evaluate_victim(
     return natural_returns(victim, victim.task, episodes, seed)
 
 
-def _slim_zip(art: _Artifact) -> bytes:
+def slim_zip(art: _Artifact) -> bytes:
     """The SB3 zip without optimiser state, byte-for-byte reproducible.
 
     SB3's ``load`` insists on every state dict it saved (``set_parameters(exact_match=True)``), so the
     optimisers stay but with their per-parameter state (Adam moments: twice the network) emptied; an
     optimizer loads such a state dict and starts its moments afresh.
     """
-    # The optimisers' ``*.pth`` entries besides those _read_artifact read; any other entry is dropped unread.
+    # The optimisers' ``*.pth`` entries besides those read_artifact read; any other entry is dropped unread.
     try:
         with zipfile.ZipFile(io.BytesIO(art.raw)) as source:
             extra = [n for n in source.namelist() if n.endswith(".pth") and n not in art.entries]
@@ -1085,8 +1089,8 @@ def ship_victim(
     Returns:
         the path of the card, ``POLICIES/NAME.json``.
     """
-    if not _NAME_RE.match(name):
-        raise ValueError(f"name must match {_NAME_RE.pattern} (e.g. ddpg-hopper-s0), got {name!r}")
+    if not NAME_RE.match(name):
+        raise ValueError(f"name must match {NAME_RE.pattern} (e.g. ddpg-hopper-s0), got {name!r}")
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {', '.join(ALGOS)}, got {algo!r}")
     if episodes < 1:
@@ -1095,9 +1099,9 @@ def ship_victim(
     zip_out, card_out = folder / f"{name}.zip", folder / f"{name}.json"
     if not overwrite and (zip_out.exists() or card_out.exists()):
         raise ArtifactError(f"victim {name} is already shipped in {folder}; pick another name or pass overwrite")
-    original = _read_artifact(Path(model_zip))
-    slim = _slim_zip(original)
-    art = _read_artifact(zip_out, slim)
+    original = read_artifact(Path(model_zip))
+    slim = slim_zip(original)
+    art = read_artifact(zip_out, slim)
     card: dict[str, Any] = {"format": _CARD_FORMAT, "name": name, "task": task, "algo": algo}
     if obs_norm is not None:
         card["obs_mean"] = [float(x) for x in obs_norm["obs_mean"]]
@@ -1116,7 +1120,7 @@ def ship_victim(
     card.update(
         {
             "activation": built.activation,
-            "net_arch": _compact_arch(built.net_arch),
+            "net_arch": compact_arch(built.net_arch),
             **({"n_critics": built.n_critics} if built.n_critics else {}),
             "hyperparameters": dict(hyperparameters),
             "timesteps": int(timesteps),
@@ -1130,7 +1134,7 @@ def ship_victim(
             "action_high": [float(x) for x in victim.act_high],
             "sha256": art.sha256,
             "zip_bytes": len(slim),
-            "versions": _versions(),
+            "versions": card_versions(),
             "sb3_artifact_version": original.entries.get("_stable_baselines3_version", b"?").decode(errors="replace"),
             "source": source or str(model_zip),
             "notes": notes,
@@ -1172,16 +1176,23 @@ def card_matches(card: Mapping[str, Any], returns: np.ndarray, seed: int = 0, re
 
 __all__ = [
     "ALGOS",
+    "NAME_RE",
     "ObsNormalizer",
     "SB3Actor",
     "SB3Critic",
     "SB3Value",
     "SB3Victim",
+    "artifact_spaces",
+    "build_policy",
     "card_matches",
+    "card_versions",
+    "compact_arch",
     "evaluate_victim",
     "load_victim",
     "natural_returns",
     "policies_dir",
+    "read_artifact",
     "ship_victim",
     "shipped_victims",
+    "slim_zip",
 ]
