@@ -180,3 +180,28 @@ def test_a_dead_runs_claim_is_taken_over(played, tmp_path):
     store.close()
     summary = run_tournament(t, str(db), workers=1, progress=False)
     assert summary["cells_played"] == len(t.cells)
+
+
+def test_a_store_in_a_folder_that_cannot_be_written_says_so(tmp_path, monkeypatch):
+    monkeypatch.setattr(store_mod, "_can_write", lambda path: False)
+    with pytest.raises(ArenaError, match="cannot create results store .*: its folder is not writable"):
+        Store(tmp_path / "new.db")
+    assert not (tmp_path / "new.db").exists()
+
+
+def test_a_victim_file_that_does_not_match_its_card_is_refused_before_any_row(tmp_path, monkeypatch):
+    import json
+
+    from osrl_arena.errors import ConfigError
+    from osrl_arena.victims import policies_dir
+
+    for ext in (".zip", ".json"):
+        shutil.copyfile(policies_dir() / f"ddpg-invertedpendulum{ext}", tmp_path / f"ddpg-invertedpendulum{ext}")
+    card = json.loads((tmp_path / "ddpg-invertedpendulum.json").read_text())
+    card["sha256"] = "0" * 64
+    (tmp_path / "ddpg-invertedpendulum.json").write_text(json.dumps(card))
+    monkeypatch.setenv("OSRL_ARENA_POLICIES", str(tmp_path))
+    data = tomllib.loads(CONFIG)
+    data["block"][0]["shields"] = ["passthrough"]
+    with pytest.raises(ConfigError, match="block\\[0\\].victims: .*sha256"):
+        parse(data)

@@ -167,6 +167,12 @@ def _check_victim(field: str, name: str, task: str, eps_unit: str = "raw") -> No
             f"{field}: eps_unit 'scale' needs the victim's fixed per-feature scale, but the card of {name!r} has no "
             "obs_scale; use eps_unit 'raw' for it"
         )
+    from osrl_arena.victims import load_victim
+
+    try:
+        load_victim(name)  # the file itself: its sha256 against the card, its shapes against the task
+    except (ArenaError, FileNotFoundError) as err:
+        raise ConfigError(f"{field}: {err}") from err
 
 
 def _check_attacker(field: str, name: str, task: str) -> None:

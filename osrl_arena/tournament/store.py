@@ -86,6 +86,8 @@ class Store:
         if readonly and not exists:
             raise ArenaError(f"results store {str(self.path)!r} not found; pass the tournament's --db path")
         self.writable = not readonly and _can_write(self.path)
+        if not exists and not self.writable:
+            raise ArenaError(f"cannot create results store {self.path}: its folder is not writable; pick another --db")
         if exists and not self.writable:
             self.conn = self._connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True)
         else:
