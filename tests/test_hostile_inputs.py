@@ -361,7 +361,7 @@ def test_play_refuses_non_integer_max_steps(capsys: pytest.CaptureFixture[str]) 
 
 @pytest.mark.parametrize("value", BAD_STEPS)
 def test_train_dynamics_config_refuses_bad_max_episode_steps(value: Any) -> None:
-    from osrl_arena.dynamics.pipeline import TrainDynamicsConfig
+    from osrl_arena.cli.dynamics import TrainDynamicsConfig
     from osrl_arena.errors import ConfigError
 
     with pytest.raises(ConfigError, match="max_episode_steps must be a whole number >= 1") as err:
@@ -377,3 +377,41 @@ def test_sarsa_config_refuses_bad_max_episode_steps(value: Any) -> None:
     with pytest.raises(ArenaError, match="--max-episode-steps must be an integer >= 0"):
         SarsaConfig(victim="zhang2020-ddpg-hopper", max_episode_steps=value)
     assert SarsaConfig(victim="zhang2020-ddpg-hopper", max_episode_steps=0).max_episode_steps == 0
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Shipping checks a policy against SB3's own policy class holding its weights, never SB3's pickle-based load
+
+
+def _zip_with_serialized_payload(tmp_path: Path, marker: Path) -> Path:
+    """The shipped victim's zip with a ``:serialized:`` field in ``data`` that SB3's ``load`` would unpickle."""
+    import base64
+    import pickle
+
+    out = tmp_path / "evil.zip"
+    with zipfile.ZipFile(REPO_POLICIES / f"{VICTIM}.zip") as src, zipfile.ZipFile(out, "w") as dst:
+        for item in src.infolist():
+            blob = src.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(blob)
+                data["lr_schedule"] = {":type:": "<class 'function'>",
+                                       ":serialized:": base64.b64encode(pickle.dumps(_Payload(marker))).decode()}
+                blob = json.dumps(data).encode()
+            dst.writestr(item, blob)
+    return out
+
+
+def test_ship_victim_never_unpickles_the_run_s_zip(tmp_path: Path) -> None:
+    marker = tmp_path / "MARKER"
+    evil = _zip_with_serialized_payload(tmp_path, marker)
+    import stable_baselines3
+
+    try:  # the payload is live: SB3's own load runs it
+        stable_baselines3.DDPG.load(evil, device="cpu")
+    except Exception:
+        pass
+    assert marker.exists()
+    marker.unlink()
+    card = sb3.ship_victim(evil, "evil-ip", TASK, "ddpg", command="test", hyperparameters={}, timesteps=0, seed=0,
+                           wall_time_s=0.0, episodes=1, policies=tmp_path / "out")
+    assert card.exists() and not marker.exists()

@@ -471,16 +471,14 @@ def _summary(returns: np.ndarray) -> dict[str, Any]:
 
 
 def _verify_with_sb3(zip_path: Path, attacker: Any, cfg: AttackerTrainConfig, norm: Mapping[str, Any] | None) -> None:
-    """The rebuilt policy acts as SB3's own ``predict`` on the (normalised) attacker observations.
-
-    This unpickles ``zip_path`` through SB3: only for the shipper's own training output.
-    """
-    from stable_baselines3 import PPO
-
+    """The rebuilt policy acts as SB3's own PPO policy holding the same weights, on the (normalised) attacker
+    observations (:func:`osrl_arena.victims.sb3.sb3_reference`: nothing is unpickled)."""
     from osrl_arena.errors import ArtifactError
+    from osrl_arena.victims.sb3 import read_artifact, sb3_reference
 
-    model = PPO.load(zip_path, device="cpu")
     env = make_attacker_env(cfg, monitor=False)
+    card = attacker.policy.card
+    model = sb3_reference("ppo", card["activation"], card["net_arch"], 0, read_artifact(Path(zip_path)).state, env)
     rng = np.random.default_rng(cfg.seed)
     rows = []
     obs, _ = env.reset(seed=cfg.seed)
@@ -547,7 +545,7 @@ def ship_attacker(
         policies: destination folder (default :func:`osrl_arena.victims.sb3.policies_dir`).
         overwrite: replace an attacker of the same name.
         notes: free text for the card.
-        verify_with_sb3: check the rebuilt policy acts as SB3's ``predict`` (SB3 unpickles the run's zip).
+        verify_with_sb3: check the rebuilt policy acts as SB3's own PPO policy holding the same weights.
 
     Returns:
         the path of the card.

@@ -1005,16 +1005,41 @@ def slim_zip(art: _Artifact) -> bytes:
 _SB3_CLASSES = {"ddpg": "DDPG", "sa-ddpg": "DDPG", "td3": "TD3", "sa-td3": "TD3", "sac": "SAC", "ppo": "PPO", "a2c": "A2C"}
 
 
-def _verify_with_sb3(zip_path: Path, victim: SB3Victim, task: str, card: Mapping[str, Any], seed: int) -> None:
-    """Check SB3's own ``load`` reads the slimmed zip and its ``predict`` equals ``victim.act``.
+def sb3_reference(algo: str, activation: str, net_arch: Any, n_critics: int, state: Mapping[str, torch.Tensor], env: Any) -> Any:
+    """SB3's own model of ``algo`` for ``env``, with the given architecture and the policy weights ``state``.
 
-    This unpickles ``zip_path`` through SB3: only for the shipper's own training output.
+    The reference a shipped policy is checked against: SB3's policy class is built from plain fields and
+    ``load_state_dict`` takes the tensors (strict: every key and shape must match), so nothing is unpickled,
+    unlike SB3's ``load``. Raises :class:`ArtifactError` if SB3's policy for that architecture has other keys.
     """
-    import gymnasium as gym
     import stable_baselines3
 
-    model = getattr(stable_baselines3, _SB3_CLASSES[victim.algo]).load(zip_path, device="cpu")
+    family = _FAMILY[algo]
+    kwargs: dict[str, Any] = {"net_arch": net_arch, "activation_fn": _ACTIVATIONS[activation]}
+    extra: dict[str, Any] = {}
+    if family != "onpolicy":
+        extra["buffer_size"] = 1  # the replay buffer is never used here
+        if family == "td3" and n_critics:
+            kwargs["n_critics"] = n_critics
+    model = getattr(stable_baselines3, _SB3_CLASSES[algo])("MlpPolicy", env, policy_kwargs=kwargs, device="cpu", **extra)
+    try:
+        model.policy.load_state_dict(dict(state), strict=True)
+    except RuntimeError as err:
+        raise ArtifactError(
+            f"SB3's {_SB3_CLASSES[algo]} policy with net_arch {net_arch}, {activation} does not take these weights "
+            f"({' '.join(str(err).split())[:300]})"
+        ) from err
+    return model
+
+
+def _verify_with_sb3(zip_path: Path, victim: SB3Victim, task: str, card: Mapping[str, Any], seed: int,
+                     built: Any, state: Mapping[str, torch.Tensor]) -> None:
+    """Check that SB3's own policy, holding the zip's weights (:func:`sb3_reference`), predicts what ``victim``
+    does: the card's algo, activation and observation statistics describe the model. Nothing is unpickled."""
+    import gymnasium as gym
+
     env = gym.make(task)
+    model = sb3_reference(victim.algo, built.activation, compact_arch(built.net_arch), built.n_critics, state, env)
     rng = np.random.default_rng(seed)
     obs_rows = []
     obs, _ = env.reset(seed=seed)
@@ -1070,8 +1095,7 @@ def ship_victim(
     :func:`evaluate_victim` does, so that re-evaluating reproduces the card.
 
     Args:
-        model_zip: the SB3 zip to ship (your own training output: with ``verify_with_sb3`` it is loaded
-            by SB3, which unpickles it).
+        model_zip: the SB3 zip to ship (read as plain JSON and tensors: never unpickled).
         name: the victim's name, ``[A-Za-z0-9][A-Za-z0-9._-]*``, e.g. ``ddpg-hopper-s0``.
         task, algo: the Gymnasium id it was trained on; one of :data:`ALGOS`.
         command: the exact training command.
@@ -1084,7 +1108,8 @@ def ship_victim(
             policy was trained on normalised observations.
         source: where the model came from (recorded on the card).
         overwrite: replace an existing victim of the same name.
-        verify_with_sb3: check that SB3 loads the slimmed zip and predicts what the rebuilt actor does.
+        verify_with_sb3: check that SB3's own policy class, holding these weights, predicts what the rebuilt
+            actor does (:func:`sb3_reference`).
 
     Returns:
         the path of the card, ``POLICIES/NAME.json``.
@@ -1115,7 +1140,7 @@ def ship_victim(
         with tempfile.TemporaryDirectory(dir=folder) as tmp:
             tmp_zip = Path(tmp) / f"{name}.zip"
             tmp_zip.write_bytes(slim)
-            _verify_with_sb3(tmp_zip, victim, task, card, seed)
+            _verify_with_sb3(tmp_zip, victim, task, card, seed, built, art.state)
     returns = natural_returns(victim, task, episodes, 0)
     card.update(
         {
