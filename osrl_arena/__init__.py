@@ -4,6 +4,24 @@
     arena = osrl_arena.env(task="Hopper-v5", eps=1.0, attack_rate=0.25, schedule="burst")
 
 The arena is also in PettingZoo's registry: ``pettingzoo.make("aec", "osrl_arena/Hopper-arena-v0")``.
+
+The package is layered; a module imports from its own package and from the layers below, never from one
+above (``tests/test_layers.py`` holds the same order and fails on a back-arrow). Bottom to top::
+
+    errors <- artifacts <- checkpoints, agents <- env <- osrl_arena (the facade) <- victims, dynamics
+        <- shields <- attacks <- tournament <- leaderboard <- cli
+
+* ``errors``, ``artifacts``, ``checkpoints``, ``agents``: the base. ``agents`` holds the agent protocol
+  (``ArenaSpec``, ``BaseAgent``) and the trivial agents, which the arena and everything above use.
+* ``env``: the arena, tasks, threat model, role views, ``play_episode`` and the batched engine
+  ``play_batch`` (the episode driver of tournaments and of attacker training).
+* ``osrl_arena`` (this file): re-exports ``agents`` and ``env``.
+* ``victims`` and ``dynamics``: one layer; neither imports the other.
+* ``shields`` (use dynamics models), ``attacks`` (may attack a shielded victim), ``tournament`` (plays
+  attackers x shields x victims), ``leaderboard`` (reads result stores).
+* ``cli``: every ``osrl-arena`` subcommand, and the ``train-dynamics`` pipeline, which uses every layer.
+
+``presets/`` is data. No private name (``_x``) is imported across packages.
 """
 
 from __future__ import annotations

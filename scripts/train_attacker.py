@@ -3,7 +3,7 @@
     python scripts/train_attacker.py --victim ddpg-invertedpendulum --eps 1.5 --timesteps 300000 \
         --run runs/attackers/ddpg-invertedpendulum-eps1.5 --ship attacker-ddpg-invertedpendulum-eps1.5
 
-A thin wrapper of ``osrl-arena train-attacker`` (the options live in ``osrl_arena/attacks/cli.py``).
+A thin wrapper of ``osrl-arena train-attacker`` (the options live in ``osrl_arena/cli/attacks.py``).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import sys
 
-from osrl_arena.attacks.cli import build_train_parser, run_train
+from osrl_arena.cli.attacks import build_train_parser, run_train
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,14 +2,14 @@
 
     python scripts/train_victim.py --task Hopper-v5 --algo ddpg --timesteps 1000000 --run runs/victims/ddpg-hopper-s0
 
-A thin wrapper of ``osrl-arena train-victim`` (the options live in ``osrl_arena/victims/cli.py``).
+A thin wrapper of ``osrl-arena train-victim`` (the options live in ``osrl_arena/cli/victims.py``).
 """
 
 from __future__ import annotations
 
 import sys
 
-from osrl_arena.victims.cli import build_train_parser, run_train
+from osrl_arena.cli.victims import build_train_parser, run_train
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -262,7 +262,7 @@ def test_train_dynamics_script_smoke(tmp_path, capsys):
     script = Path(__file__).resolve().parents[1] / "scripts" / "train_dynamics.py"
     spec = importlib.util.spec_from_file_location("train_dynamics_script", script)
     spec.loader.exec_module(importlib.util.module_from_spec(spec))  # the script imports cleanly
-    from osrl_arena.dynamics.cli import main
+    from osrl_arena.cli.dynamics import main
 
     argv = ["--victim", f"constant-{TASK}", "--kind", "linear", "--episodes", "6", "--out", str(tmp_path),
             "--calibration-episodes", "3", "--detection-episodes", "2", "--max-episode-steps", "30"]
@@ -289,7 +289,7 @@ def test_cli_registers_train_dynamics():
 @pytest.mark.slow
 def test_train_dynamics_all_kinds_on_the_shipped_victim(tmp_path, monkeypatch):
     """The whole pipeline with a real SB3 victim (FGSM detection included); about a minute."""
-    from osrl_arena.dynamics.pipeline import TrainDynamicsConfig, train_dynamics
+    from osrl_arena.cli.dynamics import TrainDynamicsConfig, train_dynamics
     from osrl_arena.shields import make_shield
 
     victims = pytest.importorskip("osrl_arena.victims")

@@ -1,4 +1,4 @@
-"""``osrl-arena play`` and its video recorder (osrl_arena/env/cli.py, osrl_arena/env/video.py)."""
+"""``osrl-arena play`` and its video recorder (osrl_arena/cli/play.py, osrl_arena/env/video.py)."""
 
 from __future__ import annotations
 

@@ -6,7 +6,7 @@
     scores = rmse(model, test, horizons=(1, 10))                    # open-loop RMSE per feature / overall
     save_dynamics(model, artifact_stem(victim_name, "mlp"), card={...})
 
-The ``train-dynamics`` command (:mod:`osrl_arena.dynamics.cli`) does all of it and writes the card.
+The ``train-dynamics`` command (:mod:`osrl_arena.cli.dynamics`) does all of it and writes the card.
 """
 
 from osrl_arena.dynamics.artifact import (

@@ -7,6 +7,7 @@ use), so that importing ``osrl_arena.victims.training`` or the CLI does not buil
 name                   what
 =====================  ======================================================================
 ``load_victim``        any SB3 DDPG/TD3/SAC/PPO/A2C zip (or a shipped name) -> ``SB3Victim``, no unpickling
+``resolve_victim``     a name -> ``(victim, task)``, the built-ins ``random-<task>``, ``constant-<task>`` too
 ``SB3Victim``          the victim agent: ``actor``, ``critic``, ``value``, ``card``, ``sha256``
 ``ship_victim``        slimmed zip + card in ``policies/``, natural return measured
 ``evaluate_victim``    natural returns over seeded episodes (reproduces the card)
@@ -23,6 +24,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from osrl_arena.victims.builtin import BUILTIN_VICTIMS, resolve_victim
     from osrl_arena.victims.deeprl import import_victim, load_sarsa_critic
     from osrl_arena.victims.sarsa import train_sarsa
     from osrl_arena.victims.sb3 import (
@@ -41,6 +43,8 @@ if TYPE_CHECKING:
     )
 
 _LAZY = {
+    "BUILTIN_VICTIMS": "osrl_arena.victims.builtin",
+    "resolve_victim": "osrl_arena.victims.builtin",
     "import_victim": "osrl_arena.victims.deeprl",
     "load_sarsa_critic": "osrl_arena.victims.deeprl",
     "train_sarsa": "osrl_arena.victims.sarsa",

@@ -1,10 +1,13 @@
-"""The ``osrl-arena`` command.
+"""The ``osrl-arena`` command: the top layer, and the only one that knows every subcommand.
 
-Each area of the package registers its subcommands through a ``register(subparsers)`` function in its own
-``cli.py`` module (listed in ``_AREAS``), so this file only dispatches. A subcommand is a function
-``run(args) -> int``; user errors (:class:`osrl_arena.errors.ArenaError`, ``ValueError``, and ``OSError`` such
-as a missing file or a folder given for a file) become one line on stderr, naming the subcommand, and exit
-code 2. SIGTERM stops a command as Ctrl-C does (what is already saved stays; exit 143, Ctrl-C 130).
+Each subcommand module of this package (listed in ``_AREAS``: ``play``, ``victims``, ``dynamics``,
+``attacks``, ``tournament``, ``leaderboard``) registers its subcommands through a ``register(subparsers)``
+function, so this file only dispatches. A subcommand is a function ``run(args) -> int``; user errors
+(:class:`osrl_arena.errors.ArenaError`, ``ValueError``, and ``OSError`` such as a missing file or a folder
+given for a file) become one line on stderr, naming the subcommand, and exit code 2. SIGTERM stops a
+command as Ctrl-C does (what is already saved stays; exit 143, Ctrl-C 130).
+
+``python -m osrl_arena.cli`` runs :func:`main` (``__main__.py``), as the ``osrl-arena`` script does.
 """
 
 from __future__ import annotations
@@ -16,12 +19,12 @@ import signal
 import sys
 
 _AREAS = (
-    "osrl_arena.env.cli",
-    "osrl_arena.victims.cli",
-    "osrl_arena.dynamics.cli",
-    "osrl_arena.attacks.cli",
-    "osrl_arena.tournament.cli",
-    "osrl_arena.leaderboard.cli",
+    "osrl_arena.cli.play",
+    "osrl_arena.cli.victims",
+    "osrl_arena.cli.dynamics",
+    "osrl_arena.cli.attacks",
+    "osrl_arena.cli.tournament",
+    "osrl_arena.cli.leaderboard",
 )
 
 
@@ -73,6 +76,3 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -51,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def resolve(args: argparse.Namespace) -> tuple[Any, str, str]:
     """``(victim, task, victim name)`` from ``--victim`` and ``--task`` (default: the victim's task)."""
-    from osrl_arena.dynamics.pipeline import resolve_victim
+    from osrl_arena.victims.builtin import resolve_victim
     from osrl_arena.errors import ConfigError
 
     victim, task = resolve_victim(args.victim, args.task)

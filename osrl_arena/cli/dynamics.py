@@ -1,14 +1,26 @@
-"""``train-dynamics``: collect, split, fit, evaluate, calibrate, write artifact + card, for one victim.
+"""``osrl-arena train-dynamics``: fit the OSRL shield's transition models for a victim.
+
+    osrl-arena train-dynamics --victim ddpg-hopper-s0 --kind all --episodes 100 --seed 0
+
+writes ``policies/dyn-<victim>-<kind>.pt`` + ``.json`` for each kind.
+
+The pipeline (:func:`train_dynamics`): collect, split, fit, evaluate, calibrate, write artifact + card, for
+one victim.
 
 One data set (the paper's: victim + random episodes) serves every kind, so ``--kind all`` compares the
 models on the same test episodes. For each kind the card records: data sizes, the exact command, 1-step
 and 10-step open-loop RMSE (per feature and overall) on held-out test episodes, the calibrated beta (1%
 clean closed-loop FPR, linf), and detection TPR/FPR at the task's three paper eps under uniform noise and
 FGSM (:func:`detection_attackers`).
+
+It sits in the top layer because it uses every layer below: victims and dynamics to collect and fit,
+shields to calibrate, attacks for the detection table.
 """
 
 from __future__ import annotations
 
+import argparse
+import os
 import platform
 import shlex
 import sys
@@ -19,7 +31,6 @@ from typing import Any
 
 import numpy as np
 
-from osrl_arena.agents import ConstantVictim, RandomVictim
 from osrl_arena.dynamics.artifact import artifact_stem, policies_dir, save_dynamics, update_card
 from osrl_arena.dynamics.data import Transitions, paper_dataset, split_episodes
 from osrl_arena.dynamics.evaluation import rmse
@@ -27,8 +38,7 @@ from osrl_arena.dynamics.models import KINDS, DynamicsModel
 from osrl_arena.dynamics.training import FitConfig, fit
 from osrl_arena.env.tasks import TASKS, get_task
 from osrl_arena.errors import ConfigError
-
-BUILTIN_VICTIMS = {"random": RandomVictim, "constant": ConstantVictim}
+from osrl_arena.victims.builtin import resolve_victim
 
 
 @dataclass(frozen=True)
@@ -36,8 +46,8 @@ class TrainDynamicsConfig:
     """What ``train-dynamics`` does (every field is a command-line option).
 
     Attributes:
-        victim: victim name for ``osrl_arena.victims.load_victim``, or ``random-<task>`` /
-            ``constant-<task>`` (built-in victims, e.g. ``random-InvertedPendulum-v5``).
+        victim: victim name for :func:`osrl_arena.victims.resolve_victim`: a shipped name, an SB3 zip, or
+            ``random-<task>`` / ``constant-<task>`` (built-in victims, e.g. ``random-InvertedPendulum-v5``).
         kind: ``linear``, ``mlp``, ``ensemble``, ``multistep`` or ``all``.
         episodes: victim episodes (the paper: 100).
         random_episodes: random-policy episodes (default: as many as ``episodes``).
@@ -94,28 +104,6 @@ class TrainDynamicsConfig:
                          members=self.members, horizon=self.horizon)
 
 
-def resolve_victim(name: str, task: str | None = None) -> tuple[Any, str]:
-    """The victim agent and its task. Built-ins: ``random-<task>``, ``constant-<task>``."""
-    prefix, _, rest = name.partition("-")
-    if prefix in BUILTIN_VICTIMS and rest in TASKS:
-        return BUILTIN_VICTIMS[prefix](), rest
-    try:
-        from osrl_arena.victims import load_victim  # written alongside; imported late on purpose
-    except ImportError as err:
-        raise ConfigError(
-            f"cannot load victim {name!r}: osrl_arena.victims.load_victim is not available ({err}); "
-            f"built-in victims are random-<task> and constant-<task>, e.g. random-InvertedPendulum-v5"
-        ) from err
-    victim = load_victim(name, task) if task else load_victim(name)
-    found = getattr(victim, "task", None) or (getattr(victim, "card", None) or {}).get("task")
-    if found and task and found != task:
-        raise ConfigError(f"victim {name!r} plays {found}, but --task {task} was given; drop --task")
-    task = found or task
-    if not task:
-        raise ConfigError(f"victim {name!r} does not say which task it plays; pass --task")
-    return victim, task
-
-
 def detection_attackers(victim: Any) -> dict[str, Any]:
     """The attackers of the card's detection table: ``uniform`` and the FGSMs the victim admits.
 
@@ -149,7 +137,7 @@ def _data_summary(data: Transitions, splits: tuple[Transitions, Transitions, Tra
 
 def _detection(model: DynamicsModel, victim: Any, task: str, cfg: TrainDynamicsConfig, cal: dict) -> dict:
     """TPR / clean FPR per attacker, beta rule and paper eps (attack at every step)."""
-    from osrl_arena.shields.loop import detection_rates  # shields depend on dynamics, not the reverse
+    from osrl_arena.shields.loop import detection_rates
     from osrl_arena.shields.osrl import OSRLShield
 
     beta_cal, beta_first_cal = np.asarray(cal["beta"]), np.asarray(cal["beta_first"])
@@ -225,3 +213,62 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
             f"({time.time() - t1:.1f}s)")
         written.append(stem.with_suffix(".json"))
     return written
+
+
+# The subcommand.
+
+_DESCRIPTION = __doc__.split("\n\nThe pipeline", 1)[0] + "\n"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--victim", required=True,
+                        help="victim name (osrl_arena.victims.load_victim), or random-<task> / constant-<task>")
+    parser.add_argument("--kind", choices=(*KINDS, "all"), default="all", help="model kind (default: all)")
+    parser.add_argument("--episodes", type=int, default=100, help="victim episodes (default: 100, the paper's)")
+    parser.add_argument("--random-episodes", type=int, default=None, help="random-policy episodes (default: = --episodes)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of collection, split, training, calibration (default: 0)")
+    parser.add_argument("--task", default=None, help="the victim's task, only if the victim does not tell")
+    parser.add_argument("--out", default=None, help="artifact folder (default: $OSRL_ARENA_POLICIES or policies/)")
+    parser.add_argument("--max-epochs", type=int, default=100, help="training epochs at most (default: 100)")
+    parser.add_argument("--patience", type=int, default=10, help="early-stopping patience in epochs (default: 10)")
+    parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256], help="hidden sizes (default: 256 256)")
+    parser.add_argument("--members", type=int, default=5, help="ensemble size (default: 5)")
+    parser.add_argument("--horizon", type=int, default=10, help="multistep rollout length (default: 10)")
+    parser.add_argument("--calibration-episodes", type=int, default=20, help="clean episodes to calibrate beta (default: 20)")
+    parser.add_argument("--detection-episodes", type=int, default=10, help="episodes per eps for TPR/FPR (default: 10)")
+    parser.add_argument("--target-fpr", type=float, default=0.01, help="calibrated beta's clean FPR (default: 0.01)")
+    parser.add_argument("--max-episode-steps", type=int, default=None, help="shorten episodes (smoke tests only)")
+
+
+def run(args: argparse.Namespace, command: str | None = None) -> int:
+    fields = {k: v for k, v in vars(args).items() if k not in ("run", "command")}
+    fields["hidden"] = tuple(fields["hidden"])
+    command = command or shlex.join(["osrl-arena", *sys.argv[1:]])
+    cfg = TrainDynamicsConfig(**fields, command=command)
+    for path in train_dynamics(cfg):
+        print(path)
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("train-dynamics", help="fit the OSRL shield's dynamics models for a victim",
+                                   description=_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    parser.set_defaults(run=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry (``scripts/train_dynamics.py``): same options, same errors as the subcommand."""
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("OSRL_ARENA_TORCH_THREADS", "1")))
+    parser = argparse.ArgumentParser(prog="train_dynamics.py", description=_DESCRIPTION,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    command = shlex.join(["python", "scripts/train_dynamics.py", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return run(args, command)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"train-dynamics: error: {err}", file=sys.stderr)
+        return 2
