@@ -22,7 +22,7 @@ from osrl_arena.leaderboard import (
     solve_zero_sum,
     worst_case,
 )
-from osrl_arena.leaderboard import cli as lb_cli
+from osrl_arena.cli import leaderboard as lb_cli
 from osrl_arena.leaderboard.metrics import EPISODE_COLUMNS
 from osrl_arena.leaderboard.synthetic import synthetic_episodes
 
