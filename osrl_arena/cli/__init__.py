@@ -31,14 +31,8 @@ _AREAS = (
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="osrl-arena", description="Attacks on RL observations meet the shields against them.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module in _AREAS:
-        try:
-            area = importlib.import_module(module)
-        except ModuleNotFoundError as err:
-            if err.name == module:
-                continue  # area not built yet
-            raise
-        area.register(sub)
+    for module in _AREAS:  # a missing area is an error, not a silently absent subcommand
+        importlib.import_module(module).register(sub)
     return parser
 
 
