@@ -4,13 +4,17 @@ OSRL (:class:`~osrl_arena.shields.osrl.OSRLShield`) is one class; its variants a
 (:data:`~osrl_arena.shields.presets.PRESETS`), built for a victim by :func:`make_shield`::
 
     shield = make_shield("osrl-paper", "ddpg-invertedpendulum-s0")   # loads policies/dyn-<victim>-mlp.pt
+
+:class:`~osrl_arena.shields.drift.DriftShield` (presets ``osrl-drift``, ``osrl-drift-paper``) adds per-row
+memory against drift: an anchored k-step roll-forward and a CUSUM on OSRL's 1-step scores.
 """
 
+from osrl_arena.shields.drift import DriftShield, calibrate_drift
 from osrl_arena.shields.loop import LoopResult, calibrate_beta, detection_rates, run_episodes
 from osrl_arena.shields.osrl import OSRLShield, exceed_score
 from osrl_arena.shields.presets import PRESETS, ShieldPreset, calibration_key, get_preset, make_shield
 
 __all__ = [
-    "OSRLShield", "exceed_score", "ShieldPreset", "PRESETS", "get_preset", "make_shield", "calibration_key",
+    "OSRLShield", "exceed_score", "DriftShield", "calibrate_drift", "ShieldPreset", "PRESETS", "get_preset", "make_shield", "calibration_key",
     "LoopResult", "run_episodes", "calibrate_beta", "detection_rates",
 ]

@@ -14,10 +14,17 @@ preset                 model       norm     beta            replace       note
 ``osrl-ensemble``      ensemble    linf     eps/2           prediction    k=5; blends where members disagree
 ``osrl-multistep``     multistep   linf     eps/2           prediction    f trained through 10-step rollouts
 ``osrl-projected``     mlp         linf     eps/2           projected     x^ projected onto [x~-eps, x~+eps]
+``osrl-drift``         mlp         linf     1% clean FPR    anchored      + k-step anchor and CUSUM (drift.py)
+``osrl-drift-paper``   mlp         linf     eps/2           anchored      the same tests on osrl-paper-v2's
 =====================  ==========  =======  ==============  ============  =====================================
 
-The last two are beyond the paper; both attack the compounding error its Section 5 blames for OSRL's
-losses under high attack rates.
+``osrl-multistep`` and ``osrl-projected`` are beyond the paper; both attack the compounding error its
+Section 5 blames for OSRL's losses under high attack rates. The two ``drift`` presets
+(:class:`~osrl_arena.shields.drift.DriftShield`, defence ``"drift"``) keep per-row memory against an
+adaptive attacker that walks the memoryless shield's roll-forward away from the truth from inside its
+beta-ball; their CUSUM (on the 1-step score in units of the card's calibrated beta), anchor scales and
+thresholds come from the dynamics card (``calibration`` key :func:`~osrl_arena.shields.drift.drift_calibration_key`,
+written by ``scripts/calibrate_drift.py`` for a 1% clean false-alarm rate of the drift tests).
 
 Version History:
 
@@ -42,6 +49,7 @@ from osrl_arena.agents import BaseAgent, Passthrough
 from osrl_arena.dynamics.artifact import artifact_stem, load_dynamics, policies_dir
 from osrl_arena.dynamics.models import KINDS
 from osrl_arena.errors import ArtifactError, ConfigError
+from osrl_arena.shields.drift import DriftShield, drift_calibration_key
 from osrl_arena.shields.osrl import FIRST_STEP, NORMS, REPLACE, OSRLShield
 
 
@@ -52,7 +60,7 @@ class ShieldPreset:
     Attributes:
         name: the preset's name (without version).
         version: bumped when behaviour changes.
-        defence: ``"osrl"`` or ``"passthrough"``.
+        defence: ``"osrl"``, ``"drift"`` (:class:`~osrl_arena.shields.drift.DriftShield`) or ``"passthrough"``.
         model: dynamics kind (``linear``, ``mlp``, ``ensemble``, ``multistep``); unused by passthrough.
         norm: ``linf`` or ``l2``.
         beta: ``"eps/2"``, ``"calibrated"`` or a number.
@@ -61,6 +69,7 @@ class ShieldPreset:
         replace: ``prediction`` or ``projected``.
         gate: the ensemble gate: None, ``"auto"`` or a number.
         beta_first: the first step's threshold rule: None (= beta) or ``"init-spread"`` (see :class:`OSRLShield`).
+        k: the drift defence's re-anchoring period (steps).
     """
 
     name: str
@@ -74,14 +83,19 @@ class ShieldPreset:
     replace: str = "prediction"
     gate: str | float | None = None
     beta_first: str | None = None
+    k: int = 10
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[a-z0-9]+(-[a-z0-9]+)*", self.name) or re.search(r"-v\d+$", self.name):
             raise ConfigError(f"preset name must be lowercase words joined by '-' without a version, got {self.name!r}")
         if self.version < 1:
             raise ConfigError(f"version must be >= 1, got {self.version}")
-        if self.defence not in ("osrl", "passthrough"):
-            raise ConfigError(f"defence must be 'osrl' or 'passthrough', got {self.defence!r}")
+        if self.defence not in ("osrl", "drift", "passthrough"):
+            raise ConfigError(f"defence must be 'osrl', 'drift' or 'passthrough', got {self.defence!r}")
+        if self.defence == "drift" and (self.replace != "prediction" or self.gate is not None):
+            raise ConfigError("defence 'drift' replaces by its anchored prediction: replace must be 'prediction' and gate None")
+        if isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1:
+            raise ConfigError(f"k must be an integer >= 1, got {self.k!r}")
         checks = {"model": KINDS, "norm": NORMS, "first_step": FIRST_STEP, "replace": REPLACE}
         for field, allowed in checks.items():
             if getattr(self, field) not in allowed:
@@ -122,6 +136,8 @@ PRESETS: dict[str, ShieldPreset] = {
         ShieldPreset("osrl-ensemble", model="ensemble", gate="auto"),
         ShieldPreset("osrl-multistep", model="multistep"),
         ShieldPreset("osrl-projected", replace="projected"),
+        ShieldPreset("osrl-drift", defence="drift", beta="calibrated"),
+        ShieldPreset("osrl-drift-paper", defence="drift", beta_first="init-spread"),
     )
 }
 
@@ -153,6 +169,8 @@ def make_shield(preset_name: str, victim_name: str, *, directory: str | Path | N
         return shield
     stem = artifact_stem(victim_name, preset.model, directory if directory is not None else policies_dir())
     model, card = load_dynamics(stem)
+    if preset.defence == "drift":
+        return _drift_shield(preset, victim_name, stem, model, card)
     beta: Any = preset.beta
     beta_first: Any = preset.beta_first
     if beta == "calibrated":
@@ -169,3 +187,72 @@ def make_shield(preset_name: str, victim_name: str, *, directory: str | Path | N
         target_fpr=preset.target_fpr, task=card.get("task"), name=preset.id,
     )
     return shield
+
+
+def _drift_shield(preset: ShieldPreset, victim_name: str, stem: Path, model: Any, card: dict) -> DriftShield:
+    calibration = card.get("calibration") or {}
+    base = calibration.get(preset.calibration_key)
+    key = drift_calibration_key(preset.norm, preset.first_step, preset.k, preset.target_fpr)
+    entry = calibration.get(key)
+    if base is None or entry is None:
+        missing = preset.calibration_key if base is None else key
+        raise ArtifactError(
+            f"{stem}.json has no calibration {missing!r} (preset {preset.id}); run "
+            f"`python scripts/calibrate_drift.py --victim {victim_name}`"
+            + (f" after `osrl-arena train-dynamics --victim {victim_name} --kind {preset.model}`" if base is None else "")
+        )
+    calibrated = preset.beta == "calibrated"
+    return DriftShield(
+        model, base["beta"] if calibrated else preset.beta, preset.norm, k=int(entry["k"]), sigma=entry["sigma"],
+        anchor_c=entry["anchor_c"], drift=entry["drift"], h=entry["h"], beta_c=base["beta"], cap=entry["cap"],
+        s_max=entry["s_max"], max_age=entry["max_age"],
+        beta_first=base.get("beta_first") if calibrated else preset.beta_first, first_step=preset.first_step,
+        task=card.get("task"), name=preset.id,
+    )
+
+
+def calibrate_drift_card(
+    victim_name: str,
+    preset_name: str = "osrl-drift",
+    *,
+    episodes: int = 20,
+    seed: int = 0,
+    max_episode_steps: int | None = None,
+    directory: str | Path | None = None,
+    write: bool = True,
+) -> dict:
+    """Calibrate a drift preset's tests on clean episodes of the victim and (``write``) add the result to
+    its dynamics card's ``calibration`` under :func:`~osrl_arena.shields.drift.drift_calibration_key`
+    (no other field of the card changes). Needs the card's calibrated OSRL beta (the 1-step test and the
+    CUSUM's scale). Returns the calibration (see :func:`~osrl_arena.shields.drift.calibrate_drift`)."""
+    import numpy as np
+
+    from osrl_arena.dynamics.artifact import update_card
+    from osrl_arena.shields.drift import calibrate_drift
+    from osrl_arena.victims import load_victim
+
+    preset = get_preset(preset_name)
+    if preset.defence != "drift":
+        raise ConfigError(f"preset {preset.id} is not a drift preset (defence {preset.defence!r})")
+    stem = artifact_stem(victim_name, preset.model, directory if directory is not None else policies_dir())
+    model, card = load_dynamics(stem)
+    calibration = dict(card.get("calibration") or {})
+    base = calibration.get(preset.calibration_key)
+    if base is None:
+        raise ArtifactError(
+            f"{stem}.json has no calibrated beta for {preset.calibration_key}; run "
+            f"`osrl-arena train-dynamics --victim {victim_name} --kind {preset.model}` first"
+        )
+    shield = DriftShield(
+        model, base["beta"], preset.norm, k=preset.k, sigma=np.ones((2 * preset.k, model.obs_dim)), anchor_c=np.inf,
+        drift=0.0, h=np.inf, beta_c=base["beta"], beta_first=base.get("beta_first"), first_step=preset.first_step,
+        task=card.get("task"), name=preset.id,
+    )
+    result = calibrate_drift(
+        shield, load_victim(victim_name), str(card["task"]), preset.target_fpr, episodes=episodes, seed=seed,
+        max_episode_steps=max_episode_steps,
+    )
+    if write:
+        calibration[drift_calibration_key(preset.norm, preset.first_step, preset.k, preset.target_fpr)] = result
+        update_card(stem, calibration=calibration)
+    return result
