@@ -40,7 +40,7 @@ class Args:
     tournament: str = field(default="paper", metadata={"help": "the tournament whose rows make the table"})
     attacker: str = field(default="fgsm-critic", metadata={"help": "the attacker of the attacked cells"})
     extra: bool = field(default=False, metadata={"help": "add the SA-DDPG (SGLD) and OSRL (calibrated) columns"})
-    ci: bool = field(default=False, metadata={"help": "cells as mean [95% bootstrap CI] instead of mean ± std"})
+    ci: bool = field(default=False, metadata={"help": "cells as mean [95%% bootstrap CI] instead of mean ± std"})
     claims: str | None = field(default=None, metadata={"help": "also test the paper's four claims; write them here"})
 
 

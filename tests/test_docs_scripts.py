@@ -62,3 +62,22 @@ def test_table1_and_its_claims_regenerate_from_the_committed_rows(tmp_path: Path
     assert _run("reproduce_paper.py", argv) == 0
     assert table.read_text() == (REPO / "docs" / "table1.md").read_text()
     assert claims.read_text() == (REPO / "docs" / "table1_claims.txt").read_text()
+
+
+def test_drift_table_regenerates_the_committed_doc(tmp_path: Path):
+    data = REPO / "docs" / "data" / "drift_shield.csv.gz"
+    if not data.exists():  # pragma: no cover - committed with the doc
+        pytest.skip("docs/data/drift_shield.csv.gz not committed")
+    out = tmp_path / "d.md"
+    assert _run("drift_table.py", ["--db", str(data), "--out", str(out)]) == 0
+    assert out.read_text() == (REPO / "docs" / "drift_shield.md").read_text()
+
+
+def test_results_page_regenerates_from_the_cards_and_rows(tmp_path: Path):
+    out = tmp_path / "results.md"
+    assert _run("results_tables.py", ["--out", str(out)]) == 0
+    assert out.read_text() == (REPO / "docs" / "results.md").read_text()
+    text = out.read_text()
+    for card in (REPO / "policies").glob("*.json"):
+        if not card.name.startswith(("dyn-", "zhang2020-")):
+            assert f"`{card.stem}`" in text  # every victim trained here and every learned attacker

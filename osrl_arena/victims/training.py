@@ -185,7 +185,7 @@ class VictimTrainConfig:
     pgd_steps: int = 5
     # Start from a shipped victim's weights (actor, critic and their targets) instead of at random. The
     # replay buffer and Adam's moments start empty (shipped zips carry neither): on Hopper that alone
-    # wrecks a 2,600-3,200 policy within a few thousand updates (scripts/probe_finetune.py).
+    # wrecks a 2,600-3,200 policy within a few thousand updates (experiments/probe_finetune.py).
     init_from: str | None = None
 
     def __post_init__(self) -> None:

@@ -1,6 +1,6 @@
 """PPO training steps/s on the bare task against PPO in the attacker role view, side by side, in one run.
 
-    python scripts/bench_attacker_training.py --tasks InvertedPendulum-v5 Hopper-v5 --steps 8192 --repeats 2
+    python benchmarks/bench_attacker_training.py --tasks InvertedPendulum-v5 Hopper-v5 --steps 8192 --repeats 2
 
 Both sides train SB3 PPO with the same hyperparameters (``AttackerTrainConfig``'s defaults, ``n_steps``
 scaled so each timing holds whole rollouts), the same ``--n-envs`` and the same vec env (``--vec-env``). The

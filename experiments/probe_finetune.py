@@ -1,6 +1,6 @@
 """Does a shipped victim survive fine-tuning? Load its weights into a fresh SB3 model and train on.
 
-    python scripts/probe_finetune.py --algo td3 --init-from td3-hopper --lr 1e-4 --warmup policy
+    python experiments/probe_finetune.py --algo td3 --init-from td3-hopper --lr 1e-4 --warmup policy
 
 The fresh model has an empty replay buffer and fresh Adam moments (shipped zips carry neither). The first
 ``--learning-starts`` steps fill the buffer, with uniform random actions (SB3's default, ``--warmup

@@ -1,6 +1,6 @@
 """SA-DDPG against DDPG under 10-step PGD, with eps in units of each feature's clean std (SA-DDPG's units).
 
-    python scripts/robust_victims_std.py --task InvertedPendulum-v5 --victims ddpg-invertedpendulum sa-ddpg-std-invertedpendulum --eps 0.3 0.1
+    python experiments/robust_victims_std.py --task InvertedPendulum-v5 --victims ddpg-invertedpendulum sa-ddpg-std-invertedpendulum --eps 0.3 0.1
 
 The std is the DDPG victim's (the first named), estimated over 10 clean episodes, so both victims face the
 same budget. Prints mean ± std of the return over ``--episodes`` seeded episodes per cell.

@@ -1,6 +1,6 @@
 """Raw Gymnasium stepping against the arena (NoAttack, Passthrough, constant victim), in one run.
 
-    python scripts/bench_arena.py --task Hopper-v5 --chunk 2000 --pairs 30
+    python benchmarks/bench_arena.py --task Hopper-v5 --chunk 2000 --pairs 30
 
 Both envs are built and warmed up once, then stepped in alternating chunks, so that drift in the machine's
 load hits both alike. Each chunk is timed in CPU time of this process (time a busy neighbour takes from us is

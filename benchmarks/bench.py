@@ -1,6 +1,6 @@
 """Tournament speed on one core: raw stepping, a naive loop, the AEC path and the batched engine.
 
-    python scripts/bench.py --task Hopper-v5 --envs 64 --steps 4000
+    python benchmarks/bench.py --task Hopper-v5 --envs 64 --steps 4000
 
 All four play the same match — FGSM (critic objective) + an OSRL shield with the paper's MLP (256-256)
 + a TD3-sized victim ([400, 300] actor and critic, random weights) — and report env steps per second:

@@ -1,6 +1,6 @@
 """Victim training speed: plain SB3 DDPG with its defaults against the settings the shipped victims use.
 
-    python scripts/bench_victim_training.py --task Hopper-v5 --steps 2000
+    python benchmarks/bench_victim_training.py --task Hopper-v5 --steps 2000
 
 Each configuration first fills its replay buffer with ``--warmup`` random steps (not timed), then is timed
 over ``--steps`` training steps (one gradient step per env step), in one run, so the ratios compare like

@@ -1,0 +1,78 @@
+"""Every user tool in scripts/, every benchmark in benchmarks/ and every driver in experiments/ runs.
+
+Each file answers ``--help`` with exit code 0 (in a subprocess, as a user runs it); the benchmarks and the
+cheap tools also make a tiny real run. The tools with their own tests (tests/test_docs_scripts.py,
+test_reproduce_paper.py, test_stop_at_checkpoint.py, test_watch_checkpoints.py, test_victims.py,
+test_dynamics.py) are run for real there.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+FILES = sorted(str(p.relative_to(REPO)) for d in ("scripts", "benchmarks", "experiments") for p in (REPO / d).glob("*.py"))
+ENV = {**os.environ, "OSRL_ARENA_TORCH_THREADS": "1", "MPLBACKEND": "Agg"}
+
+
+def _run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, *args], cwd=REPO, env=ENV, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def helps() -> dict[str, subprocess.CompletedProcess]:
+    """``python FILE --help`` for every file, two at a time (most of each is importing torch)."""
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(zip(FILES, pool.map(lambda f: _run(f, "--help", timeout=120), FILES)))
+
+
+def test_the_folders_hold_what_they_should():
+    assert {"scripts/import_sa_ddpg.py", "scripts/reproduce_paper.py", "benchmarks/bench.py"} <= set(FILES)
+    assert not list((REPO / "scripts").glob("*.sh")), "shell queues belong in experiments/README.md"
+    assert not list((REPO / "scripts").glob("bench*.py")), "benchmarks live in benchmarks/"
+
+
+@pytest.mark.parametrize("path", FILES)
+def test_help_exits_0(helps, path: str):
+    done = helps[path]
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "usage:" in done.stdout
+
+
+def test_bench_tiny_run():
+    done = _run("benchmarks/bench.py", "--envs", "2", "--steps", "40", "--episode-steps", "10")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "batched engine (2 envs)" in done.stdout and "targets:" in done.stdout
+
+
+def test_bench_arena_tiny_run():
+    done = _run("benchmarks/bench_arena.py", "--chunk", "100", "--pairs", "3")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "x raw" in done.stdout
+
+
+def test_bench_victim_training_tiny_run():
+    done = _run("benchmarks/bench_victim_training.py", "--steps", "3", "--warmup", "50")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "SA-DDPG" in done.stdout
+
+
+def test_bench_attacker_training_tiny_run():
+    args = ["--tasks", "InvertedPendulum-v5", "--steps", "64", "--repeats", "1", "--n-envs", "1", "--vec-env", "dummy"]
+    done = _run("benchmarks/bench_attacker_training.py", *args)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "InvertedPendulum-v5" in done.stdout
+
+
+def test_attack_table_on_committed_rows(tmp_path: Path):
+    done = _run("scripts/attack_table.py", "docs/data/quick.csv.gz")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "fgsm-critic" in done.stdout and "tpr" in done.stdout
+    missing = _run("scripts/attack_table.py", str(tmp_path / "none.db"))
+    assert missing.returncode == 2 and missing.stderr.startswith("attack_table:") and len(missing.stderr.splitlines()) == 1
