@@ -122,6 +122,7 @@ def render(rows_path: Path, folder: Path) -> str:
         "PPO in the attacker role view, every step attackable; the victim's return over "
         f"{', '.join(map(str, sorted(n_eval)))} seeded episodes,",
         "mean ± std, with no attack, under uniform noise in the same eps-ball, and under the learned attacker.",
+        "The small eps are chosen where noise barely hurts the victim, so that beating noise means something.",
         "",
         *attackers_section(cards),
         "",
