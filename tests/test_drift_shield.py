@@ -134,6 +134,14 @@ def test_any_alarm_outputs_the_anchored_chain():
     np.testing.assert_allclose(out, [[0.5, 0.0]])  # the chain from the anchor, not x^ from the last output
 
 
+def test_projected_replacement_stays_in_the_eps_box_around_x_tilde():
+    shield = drift_shield(h=np.inf, anchor_c=np.inf, replace="projected", spec=make_spec(eps=1.0))
+    shield.act(shield_obs([[0.5, 0.0]], [[0.0, 0.0]], [[0.0, 0.0]], first=1.0))
+    out = shield.act(shield_obs([[5.0, 0.0]], [[2.0, 0.0]], [[0.0, 0.0]]))
+    assert shield.detected[0]
+    np.testing.assert_allclose(out, [[4.0, 0.0]])  # the chain (0.5, 0) projected onto [x~ - 1, x~ + 1]
+
+
 def test_rows_are_independent_and_memory_needs_reset():
     walk = slow_walk(1.0, 12)
     single, _ = play(drift_shield(), walk)
@@ -169,11 +177,12 @@ finite_or_wild = st.one_of(
 @given(
     steps=st.lists(st.lists(finite_or_wild, min_size=7, max_size=7), min_size=1, max_size=6),
     low=st.floats(-5, 0), width=st.floats(0, 10), infinite=st.booleans(), norm=st.sampled_from(["linf", "l2"]),
-    coef=st.floats(-1e3, 1e3), anchor_c=st.sampled_from([0.5, np.inf]),
+    coef=st.floats(-1e3, 1e3), anchor_c=st.sampled_from([0.5, np.inf]), replace=st.sampled_from(["prediction", "projected"]),
 )
-def test_output_always_finite_and_inside_bounds(steps, low, width, infinite, norm, coef, anchor_c):
+def test_output_always_finite_and_inside_bounds(steps, low, width, infinite, norm, coef, anchor_c, replace):
     spec = make_spec(low=-np.inf if infinite else low, high=np.inf if infinite else low + width)
-    shield = drift_shield(linear_model(a=coef, b=coef), rows=1, spec=spec, norm=norm, anchor_c=anchor_c, h=0.5)
+    shield = drift_shield(linear_model(a=coef, b=coef), rows=1, spec=spec, norm=norm, anchor_c=anchor_c, h=0.5,
+                          replace=replace)
     for t, row in enumerate(steps):
         obs = np.array([row])
         obs[:, -1] = 1.0 if t == 0 else 0.0
@@ -206,6 +215,7 @@ def test_output_always_finite_and_inside_bounds(steps, low, width, infinite, nor
         ({"beta_c": [1.0, 0.0]}, "beta_c must be a number or"),
         ({"beta": "calibrated"}, "beta='calibrated' is not supported"),
         ({"norm": "l1"}, "norm must be one of linf, l2"),
+        ({"replace": "blend"}, "replace must be one of prediction, projected"),
     ],
 )
 def test_bad_config_raises_config_error_with_one_line(kw, match):
@@ -320,3 +330,17 @@ def test_make_shield_names_the_missing_drift_calibration(tmp_path, monkeypatch):
         make_shield("osrl-drift", "v0")
     assert key in str(err.value)
     assert isinstance(make_shield("osrl-paper", "v0"), OSRLShield)
+
+
+def test_drift_presets_build_from_the_card():
+    from osrl_arena.shields.presets import get_preset, make_shield
+
+    _shipped()
+    shields = {p: make_shield(p, VICTIM) for p in ("osrl-drift", "osrl-drift-paper", "osrl-drift-projected")}
+    for preset, shield in shields.items():
+        assert isinstance(shield, DriftShield) and shield.name == get_preset(preset).id and shield.k == 10
+    assert shields["osrl-drift-projected"].replace == "projected" and shields["osrl-drift"].replace == "prediction"
+    assert shields["osrl-drift-paper"].beta_rule == "eps/2"
+    np.testing.assert_array_equal(shields["osrl-drift"].beta_rule, shields["osrl-drift-paper"].beta_c_rule)
+    with pytest.raises(ConfigError, match="gate must be None"):
+        type(get_preset("osrl-drift"))("x-drift", defence="drift", model="ensemble", gate="auto")

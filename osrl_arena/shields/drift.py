@@ -24,7 +24,9 @@ This shield keeps per-row memory (one row per env row of ``reset(seeds)``) and a
 
 The 1-step test of OSRL (``||(x~_t - x^_t) / beta|| > 1``) is kept. When any test fires the shield outputs
 the anchored prediction x'_t (clipped into [low, high], finite) instead of x~_t, so the victim and the next
-step's 1-step prediction go on from the chain, not from the walked observations. (Replacing by x^_t on a
+step's 1-step prediction go on from the chain, not from the walked observations (``replace="projected"``:
+the prediction projected onto [x~ - eps, x~ + eps], for models whose k-step roll-forward drifts farther
+from the truth than eps, as on InvertedPendulum). (Replacing by x^_t on a
 1-step alarm, as OSRL does, can lock the shield out: x^ then rolls on from its own output however far the
 truth is, while the chain has re-anchored.)
 
@@ -86,6 +88,9 @@ class DriftShield(OSRLShield):
         cap: each step adds at most ``cap`` to S (default 1: larger residuals are the 1-step test's).
         s_max: S is capped at ``s_max`` (None: 2h).
         max_age: the chain re-anchors after this many steps even when a test fires (None: K).
+        replace: ``"prediction"`` (output the anchored prediction on an alarm) or ``"projected"`` (its
+            projection onto the box [x~ - eps, x~ + eps], which holds the truth: per feature never farther
+            from it than the prediction; the chain itself is not projected, so the tests are unchanged).
 
     After ``act``: ``detected`` (n,) (any test fired), ``fired_step``, ``fired_cusum``, ``fired_anchor``
     (n,) each, ``score`` (n,) (the 1-step ``||d / beta||``), ``cusum`` (n,) (S), ``age`` (n,).
@@ -108,12 +113,15 @@ class DriftShield(OSRLShield):
         max_age: int | None = None,
         beta_first: float | np.ndarray | str | None = None,
         first_step: str = "mean",
+        replace: str = "prediction",
         task: str | None = None,
         name: str = "osrl-drift",
     ) -> None:
         if isinstance(beta, str) and beta == "calibrated":
             raise ConfigError("DriftShield: beta='calibrated' is not supported; pass the calibrated beta (a number or (N,) array)")
-        super().__init__(dynamics, beta, norm, beta_first=beta_first, first_step=first_step, task=task, name=name)
+        super().__init__(
+            dynamics, beta, norm, beta_first=beta_first, first_step=first_step, replace=replace, task=task, name=name
+        )
         if isinstance(k, (bool, np.bool_)) or int(k) != k or k < 1:
             raise ConfigError(f"k must be an integer >= 1, got {k!r}")
         self.k = int(k)
@@ -224,7 +232,14 @@ class DriftShield(OSRLShield):
         else:
             fire_anchor = np.zeros(n, dtype=bool)
         fire = fire_step | fire_cusum | fire_anchor
-        out = self._clip(np.where(fire[:, None], chain, x_tilde))
+        out = np.where(fire[:, None], chain, x_tilde)
+        if self.replace == "projected":  # the truth is in the eps-box around x~: never farther from it per feature
+            eps = np.broadcast_to(np.asarray(spec.eps, dtype=np.float64), x_tilde.shape)
+            ok = np.isfinite(x_tilde)
+            with np.errstate(over="ignore", invalid="ignore"):
+                lo, hi = np.where(ok, x_tilde - eps, -np.inf), np.where(ok, x_tilde + eps, np.inf)
+            out = np.where(fire[:, None], np.clip(out, lo, hi), out)
+        out = self._clip(out)
         # Memory: every k steps re-anchor on x~ if neither drift test fired (the 1-step test may have: after an
         # alarm x^ follows the chain, whose k-step error can exceed the 1-step beta: that is the anchor test's
         # call), and after max_age whatever fired (so that clean alarms cannot lock the chain away for good).

@@ -4,27 +4,30 @@ A preset is a :class:`ShieldPreset` (no new classes): which defence, which dynam
 Ids are ``<name>-v<version>`` (``osrl-paper-v1``); the bare name means the latest version. A version is
 bumped whenever a preset's behaviour (hence its scores) changes, as Gymnasium does for env ids.
 
-=====================  ==========  =======  ==============  ============  =====================================
-preset                 model       norm     beta            replace       note
-=====================  ==========  =======  ==============  ============  =====================================
-``passthrough``        -           -        -               -             no defence
-``osrl-paper``         mlp         linf     eps/2           prediction    the paper (Sections 3.4, 4)
-``osrl-linear``        linear      linf     eps/2           prediction    paper's linear f (Section 3.3)
-``osrl-calibrated``    mlp         linf     1% clean FPR    prediction    beta from the dynamics card
-``osrl-ensemble``      ensemble    linf     eps/2           prediction    k=5; blends where members disagree
-``osrl-multistep``     multistep   linf     eps/2           prediction    f trained through 10-step rollouts
-``osrl-projected``     mlp         linf     eps/2           projected     x^ projected onto [x~-eps, x~+eps]
-``osrl-drift``         mlp         linf     1% clean FPR    anchored      + k-step anchor and CUSUM (drift.py)
-``osrl-drift-paper``   mlp         linf     eps/2           anchored      the same tests on osrl-paper-v2's
-=====================  ==========  =======  ==============  ============  =====================================
+==========================  ==========  =======  ==============  ============  =====================================
+preset                      model       norm     beta            replace       note
+==========================  ==========  =======  ==============  ============  =====================================
+``passthrough``             -           -        -               -             no defence
+``osrl-paper``              mlp         linf     eps/2           prediction    the paper (Sections 3.4, 4)
+``osrl-linear``             linear      linf     eps/2           prediction    paper's linear f (Section 3.3)
+``osrl-calibrated``         mlp         linf     1% clean FPR    prediction    beta from the dynamics card
+``osrl-ensemble``           ensemble    linf     eps/2           prediction    k=5; blends where members disagree
+``osrl-multistep``          multistep   linf     eps/2           prediction    f trained through 10-step rollouts
+``osrl-projected``          mlp         linf     eps/2           projected     x^ projected onto [x~-eps, x~+eps]
+``osrl-drift``              mlp         linf     1% clean FPR    anchored      + k-step anchor and CUSUM (drift.py)
+``osrl-drift-paper``        mlp         linf     eps/2           anchored      the same tests, osrl-paper-v2's beta
+``osrl-drift-projected``    mlp         linf     1% clean FPR    projected     osrl-drift, output in [x~-eps, x~+eps]
+==========================  ==========  =======  ==============  ============  =====================================
 
 ``osrl-multistep`` and ``osrl-projected`` are beyond the paper; both attack the compounding error its
-Section 5 blames for OSRL's losses under high attack rates. The two ``drift`` presets
+Section 5 blames for OSRL's losses under high attack rates. The three ``drift`` presets
 (:class:`~osrl_arena.shields.drift.DriftShield`, defence ``"drift"``) keep per-row memory against an
 adaptive attacker that walks the memoryless shield's roll-forward away from the truth from inside its
 beta-ball; their CUSUM (on the 1-step score in units of the card's calibrated beta), anchor scales and
 thresholds come from the dynamics card (``calibration`` key :func:`~osrl_arena.shields.drift.drift_calibration_key`,
-written by ``scripts/calibrate_drift.py`` for a 1% clean false-alarm rate of the drift tests).
+written by ``scripts/calibrate_drift.py`` for a 1% clean false-alarm rate of the drift tests, with
+``osrl-drift``'s 1-step test; ``osrl-drift-paper`` and ``osrl-drift-projected`` reuse that calibration, so
+their clean rates are measured, not calibrated).
 
 Version History:
 
@@ -92,8 +95,8 @@ class ShieldPreset:
             raise ConfigError(f"version must be >= 1, got {self.version}")
         if self.defence not in ("osrl", "drift", "passthrough"):
             raise ConfigError(f"defence must be 'osrl', 'drift' or 'passthrough', got {self.defence!r}")
-        if self.defence == "drift" and (self.replace != "prediction" or self.gate is not None):
-            raise ConfigError("defence 'drift' replaces by its anchored prediction: replace must be 'prediction' and gate None")
+        if self.defence == "drift" and self.gate is not None:
+            raise ConfigError("defence 'drift' has no ensemble gate: gate must be None")
         if isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1:
             raise ConfigError(f"k must be an integer >= 1, got {self.k!r}")
         checks = {"model": KINDS, "norm": NORMS, "first_step": FIRST_STEP, "replace": REPLACE}
@@ -138,6 +141,7 @@ PRESETS: dict[str, ShieldPreset] = {
         ShieldPreset("osrl-projected", replace="projected"),
         ShieldPreset("osrl-drift", defence="drift", beta="calibrated"),
         ShieldPreset("osrl-drift-paper", defence="drift", beta_first="init-spread"),
+        ShieldPreset("osrl-drift-projected", defence="drift", beta="calibrated", replace="projected"),
     )
 }
 
@@ -191,11 +195,12 @@ def make_shield(preset_name: str, victim_name: str, *, directory: str | Path | N
 
 def _drift_shield(preset: ShieldPreset, victim_name: str, stem: Path, model: Any, card: dict) -> DriftShield:
     calibration = card.get("calibration") or {}
-    base = calibration.get(preset.calibration_key)
+    base_key = calibration_key(preset.norm, "prediction", preset.first_step, preset.target_fpr)
+    base = calibration.get(base_key)
     key = drift_calibration_key(preset.norm, preset.first_step, preset.k, preset.target_fpr)
     entry = calibration.get(key)
     if base is None or entry is None:
-        missing = preset.calibration_key if base is None else key
+        missing = base_key if base is None else key
         raise ArtifactError(
             f"{stem}.json has no calibration {missing!r} (preset {preset.id}); run "
             f"`python scripts/calibrate_drift.py --victim {victim_name}`"
@@ -207,7 +212,7 @@ def _drift_shield(preset: ShieldPreset, victim_name: str, stem: Path, model: Any
         anchor_c=entry["anchor_c"], drift=entry["drift"], h=entry["h"], beta_c=base["beta"], cap=entry["cap"],
         s_max=entry["s_max"], max_age=entry["max_age"],
         beta_first=base.get("beta_first") if calibrated else preset.beta_first, first_step=preset.first_step,
-        task=card.get("task"), name=preset.id,
+        replace=preset.replace, task=card.get("task"), name=preset.id,
     )
 
 
@@ -237,10 +242,11 @@ def calibrate_drift_card(
     stem = artifact_stem(victim_name, preset.model, directory if directory is not None else policies_dir())
     model, card = load_dynamics(stem)
     calibration = dict(card.get("calibration") or {})
-    base = calibration.get(preset.calibration_key)
+    base_key = calibration_key(preset.norm, "prediction", preset.first_step, preset.target_fpr)
+    base = calibration.get(base_key)
     if base is None:
         raise ArtifactError(
-            f"{stem}.json has no calibrated beta for {preset.calibration_key}; run "
+            f"{stem}.json has no calibrated beta for {base_key}; run "
             f"`osrl-arena train-dynamics --victim {victim_name} --kind {preset.model}` first"
         )
     shield = DriftShield(
