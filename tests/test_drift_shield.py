@@ -239,8 +239,9 @@ def _shipped(preset: str = "osrl-drift"):
     return victim
 
 
+@pytest.mark.parametrize("preset", ["osrl-drift", "osrl-drift-projected"])
 @pytest.mark.parametrize("attacker", ["fgsm-critic", "shield-aware"])
-def test_batched_rows_equal_aec_rows(attacker):
+def test_batched_rows_equal_aec_rows(attacker, preset):
     from osrl_arena import play_episode
     from osrl_arena.attacks import make_attacker
     from osrl_arena.env.batch import play_batch
@@ -251,7 +252,7 @@ def test_batched_rows_equal_aec_rows(attacker):
     kw = dict(task="InvertedPendulum-v5", eps=1.5, attack_rate=0.5, max_episode_steps=150)
 
     def agents():
-        shield = make_shield("osrl-drift", VICTIM)
+        shield = make_shield(preset, VICTIM)
         return make_attacker(attacker, victim, **({"shield": shield} if attacker == "shield-aware" else {})), shield
 
     alone = []
