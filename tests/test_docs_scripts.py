@@ -73,6 +73,13 @@ def test_drift_table_regenerates_the_committed_doc(tmp_path: Path):
     assert out.read_text() == (REPO / "docs" / "drift_shield.md").read_text()
 
 
+def test_worst_case_table_regenerates_the_committed_doc(tmp_path: Path):
+    out = tmp_path / "w.md"
+    assert _run("worst_case_table.py", ["--db", str(REPO / "docs" / "data" / "shield_plus_robust.csv.gz"), "--out", str(out)]) == 0
+    assert out.read_text() == (REPO / "docs" / "shield_plus_robust.md").read_text()
+    assert "## Findings" in out.read_text()
+
+
 def test_results_page_regenerates_from_the_cards_and_rows(tmp_path: Path):
     out = tmp_path / "results.md"
     assert _run("results_tables.py", ["--out", str(out)]) == 0

@@ -1,0 +1,135 @@
+"""The worst-case table of a tournament: every defender (victim + shield) against every attacker, per task.
+
+    osrl-arena tournament experiments/shield_plus_robust.toml --db runs/shield_plus_robust.db --workers 1
+    osrl-arena export --db runs/shield_plus_robust.db --out docs/data/shield_plus_robust.csv.gz
+    python scripts/worst_case_table.py --db docs/data/shield_plus_robust.csv.gz --out docs/shield_plus_robust.md
+
+Per task and eps: the mean return [95% bootstrap CI] of each defender against each attacker (``none`` is the
+clean return), its worst case (the attacker with the lowest mean, and that cell's CI), and the zero-sum game
+of attacker against defender on the mean returns (value and both equilibrium mixtures, by linear
+programming). Then, per task, whether the defender with the best worst case beats both undefended victims'
+worst cases with CIs separated. Every number comes from the rows; none is typed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from osrl_arena.errors import ArenaError
+from osrl_arena.leaderboard.io import load_episodes
+from osrl_arena.leaderboard.metrics import solve_zero_sum
+from osrl_arena.leaderboard.paper_table import mean_ci
+
+TITLE = "# Worst case over attackers: each defender against the strongest attacks"
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _shown(source: str) -> str:
+    """``source`` as the doc names it: relative to the repository when it lies inside it."""
+    path = Path(source).resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else source
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.1f}" if abs(v) < 100 else f"{v:.0f}"
+
+
+def _cell(x: np.ndarray) -> tuple[float, float, float]:
+    lo, hi = mean_ci(x)
+    return float(np.mean(x)), lo, hi
+
+
+def _text(c: tuple[float, float, float]) -> str:
+    return f"{_fmt(c[0])} [{_fmt(c[1])}, {_fmt(c[2])}]"
+
+
+def defender_label(victim: str, shield: str) -> str:
+    return victim if shield == "passthrough" else f"{victim} + {shield}"
+
+
+def task_section(df: pd.DataFrame) -> tuple[list[str], str]:
+    """Markdown lines for one (task, eps) and the one-line finding."""
+    task, eps, unit = df["task"].iloc[0], float(df["eps"].iloc[0]), df["eps_unit"].iloc[0]
+    df = df.assign(defender=[defender_label(v, s) for v, s in zip(df["victim"], df["shield"])])
+    defenders = list(dict.fromkeys(df["defender"]))
+    attackers = ["none"] + sorted(a for a in df["attacker"].unique() if a != "none")
+    cells = {(d, a): _cell(g["return"].to_numpy()) for (d, a), g in df.groupby(["defender", "attacker"])}
+    n = int(df.groupby(["defender", "attacker"]).size().min())
+    lines = [f"## {task}, eps = {eps:g} ({unit} units), {n} episodes a cell", "",
+             "| defender | " + " | ".join(attackers) + " | worst case | shield alarms: clean / worst case |",
+             "|---" * (len(attackers) + 3) + "|"]
+    worst: dict[str, tuple[str, tuple[float, float, float]]] = {}
+    for d in defenders:
+        attacked = [(a, cells[(d, a)]) for a in attackers[1:] if (d, a) in cells]
+        worst[d] = min(attacked, key=lambda item: item[1][0]) if attacked else ("none", cells[(d, "none")])
+        row = [_text(cells[(d, a)]) if (d, a) in cells else "—" for a in attackers]
+        lines.append(f"| {d} | " + " | ".join(row) + f" | {_text(worst[d][1])} ({worst[d][0]}) | {_alarms(df, d, worst[d][0])} |")
+    payoff = pd.DataFrame({d: [cells[(d, a)][0] for a in attackers[1:]] for d in defenders}, index=attackers[1:])
+    value, att_mix, def_mix = solve_zero_sum(payoff)
+    mix = lambda s: ", ".join(f"{k} {v:.2f}" for k, v in s.items() if v > 0)  # noqa: E731
+    lines += ["", f"Game value (mean return the defender can guarantee, mixing): {_fmt(value)}; defender mix: "
+              f"{mix(def_mix)}; attacker mix: {mix(att_mix)}.", ""]
+    shielded = [(d, d.split(" + ")[0]) for d in defenders if " + " in d and d.split(" + ")[0] in worst]
+    changes = [f"{d.split(' + ')[1]} in front of {v} moves its worst case from {_text(worst[v][1])} to "
+               f"{_text(worst[d][1])}" for d, v in shielded]
+    best = max(defenders, key=lambda d: worst[d][1][0])
+    bare = [d for d in defenders if " + " not in d and d != best]
+    separated = all(worst[best][1][1] > worst[b][1][2] for b in bare)
+    verdict = "beats" if separated else "does not beat (CIs overlap)"
+    finding = (f"{task} (eps {eps:g}): the best worst case is {best}'s, {_text(worst[best][1])} under "
+               f"{worst[best][0]}; it {verdict} the undefended " + " and ".join(f"{b}'s {_text(worst[b][1])}" for b in bare)
+               + (" with CIs separated." if separated else ".") + (" " + "; ".join(changes) + "." if changes else ""))
+    return lines, finding
+
+
+def _alarms(df: pd.DataFrame, defender: str, attacker: str) -> str:
+    """Clean false-alarm rate (alarm steps / steps) and, under ``attacker``, the detection rate (alarmed
+    attacked steps / attacked steps); a dash without a shield."""
+    if " + " not in defender:
+        return "—"
+    rows = df[df["defender"] == defender]
+    clean, hit = rows[rows["attacker"] == "none"], rows[rows["attacker"] == attacker]
+    rate = lambda num, den: f"{100.0 * num / den:.1f}%" if den > 0 else "—"  # noqa: E731
+    return (f"{rate(clean['detections'].sum(), clean['length'].sum())} / "
+            f"{rate(hit['detected_attacked'].sum(), hit['attacked_steps'].sum())}")
+
+
+def render(df: pd.DataFrame, source: str) -> str:
+    if df.empty:
+        raise ArenaError("the store has no episodes; run the tournament first")
+    out = [TITLE, "", f"Generated by `python scripts/worst_case_table.py --db {_shown(source)} --out ...` from the rows of",
+           f"tournament(s) {', '.join(sorted(df['tournament'].unique()))}. Each cell: mean return [95% bootstrap CI of",
+           "the mean]; `none` is the clean return. Worst case: the attacker with the lowest mean.", ""]
+    findings = []
+    for _, g in df.groupby(["task", "eps"], sort=True):
+        lines, finding = task_section(g)
+        out += lines
+        findings.append(finding)
+    out += ["## Findings (computed from the same rows)", ""] + [f"- {f}" for f in findings]
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--db", required=True, help="results store or its CSV export (.csv / .csv.gz)")
+    parser.add_argument("--out", type=Path, help="Markdown file to write (default: print)")
+    args = parser.parse_args(argv)
+    try:
+        text = render(load_episodes(args.db), args.db)
+    except ArenaError as err:
+        print(f"worst_case_table: error: {err}", file=sys.stderr)
+        return 2
+    if args.out:
+        args.out.write_text(text)
+    else:
+        print(text, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
