@@ -112,7 +112,7 @@ def attacker_obs(x: np.ndarray, allowed=True, t: int = 0) -> np.ndarray:
 def make(name: str, spec: ArenaSpec, seeds, victim=VICTIM, **kw):
     if name.startswith("timed"):
         kw.setdefault("threshold", -np.inf)  # always fire: no calibration needed
-    if name == "shield-aware":
+    if name in ("shield-aware", "drift-aware"):  # drift-aware against a non-drift shield: shield-aware
         kw.setdefault("shield", FakeShield())
     if name in ("rs", "rs-mad"):  # the toy victim has no robust-Sarsa critic: its own critic stands in
         kw.setdefault("critic", victim.critic)
@@ -209,7 +209,7 @@ def test_zero_where_not_allowed(name):
     allowed = np.arange(12) % 3 != 0
     a = run(make(name, spec, range(12)), spec, x, allowed=allowed, steps=2)
     assert (a[~allowed] == 0).all()
-    if name not in ("none", "shield-aware"):  # shield-aware: rows far from the prediction are left alone
+    if name not in ("none", "shield-aware", "drift-aware"):  # shield-aware: rows far from the prediction are left alone
         assert (np.abs(a[allowed]).sum(axis=1) > 0).all()
 
 

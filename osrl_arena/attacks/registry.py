@@ -15,6 +15,8 @@ name                   attacker                                               ne
 ``timed-action``       :class:`~osrl_arena.attacks.timed.TimedAttack`,        victim; ``calibrate``
                        ``action``
 ``shield-aware``       :class:`~osrl_arena.attacks.shield_aware.ShieldAware`  victim, ``shield=``
+``drift-aware``        :class:`~osrl_arena.attacks.drift_aware.DriftAware`:   victim, ``shield=``
+                       shield-aware inside every test of a DriftShield
 ``sa-critic``          :class:`~osrl_arena.attacks.sa_ddpg.SAPGD`: SA_DDPG's  victim with a critic
                        critic attack (10-step PGD, small start, last iterate)
 ``mad``                SA_DDPG's maximal-action-difference attack             victim
@@ -50,12 +52,15 @@ _REGISTRY: dict[str, tuple[str, dict[str, Any], bool]] = {
     "timed-value": ("osrl_arena.attacks.timed:TimedAttack", {"criterion": "value_drop"}, True),
     "timed-action": ("osrl_arena.attacks.timed:TimedAttack", {"criterion": "action"}, True),
     "shield-aware": ("osrl_arena.attacks.shield_aware:ShieldAware", {}, True),
+    "drift-aware": ("osrl_arena.attacks.drift_aware:DriftAware", {}, True),
     "sa-critic": ("osrl_arena.attacks.sa_ddpg:SAPGD", {"variant": "sa-critic"}, True),
     "mad": ("osrl_arena.attacks.sa_ddpg:SAPGD", {"variant": "mad"}, True),
     "rs": ("osrl_arena.attacks.sa_ddpg:SAPGD", {"variant": "rs"}, True),
     "rs-mad": ("osrl_arena.attacks.sa_ddpg:SAPGD", {"variant": "rs-mad"}, True),
 }
 _WRAP_IN_BOUNDS = ("uniform", "gaussian")
+#: Attackers made with the match's shield (white-box on the defence).
+NEEDS_SHIELD = ("shield-aware", "drift-aware")
 
 ATTACKER_NAMES: tuple[str, ...] = (*_REGISTRY, "learned:<path>")
 
@@ -90,8 +95,8 @@ def make_attacker(name: str, victim: Any = None, **kw: Any) -> Any:
     clash = sorted(set(fixed) & set(kw))
     if clash:
         raise ConfigError(f"attacker {name!r} fixes {', '.join(clash)}; pick another name instead of passing it")
-    if name == "shield-aware" and kw.get("shield") is None:
-        raise ConfigError("attacker 'shield-aware' needs the shield it adapts to: make_attacker('shield-aware', victim, shield=shield)")
+    if name in NEEDS_SHIELD and kw.get("shield") is None:
+        raise ConfigError(f"attacker {name!r} needs the shield it adapts to: make_attacker({name!r}, victim, shield=shield)")
     cls = _load(entry_point)
     try:
         if needs_victim:
@@ -125,12 +130,12 @@ def _clean_states(victim: Any, task: str, max_episode_steps: int) -> Any:
 
 
 def make_opponents(attacker_name: str, shield_name: str, victim: Any, victim_name: str, spec: Any) -> tuple[Any, Any]:
-    """The ``(attacker, shield)`` of a match, set up for the arena ``spec``: the shield-aware attacker gets
-    the shield it adapts to, and a timed attacker is calibrated on clean states of the victim."""
+    """The ``(attacker, shield)`` of a match, set up for the arena ``spec``: the shield-aware and drift-aware
+    attackers get the shield they adapt to, and a timed attacker is calibrated on clean states of the victim."""
     from osrl_arena.shields.presets import make_shield
 
     shield = make_shield(shield_name, victim_name)
-    attacker = make_attacker(attacker_name, victim, **({"shield": shield} if attacker_name == "shield-aware" else {}))
+    attacker = make_attacker(attacker_name, victim, **({"shield": shield} if attacker_name in NEEDS_SHIELD else {}))
     for agent in (shield, attacker):
         agent.setup(spec)
     if callable(getattr(attacker, "calibrate", None)) and getattr(attacker, "threshold", 0) is None:

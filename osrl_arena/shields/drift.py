@@ -35,7 +35,8 @@ or unchecked with ``first_step="passthrough"``); the output y_0 becomes the anch
 
 One dynamics forward per step for all rows (the 1-step and the chain inputs stacked). Deterministic.
 ``predict(obs)`` is OSRL's 1-step prediction (pure), so the shield-aware attacker adapts to the 1-step test
-it can see; ``beta``, ``beta_first``, ``norm``, ``first_step`` are OSRL's.
+it can see; ``step_predictions`` (pure) gives the 1-step and chain predictions of the next ``act``, which the
+drift-aware attacker (:mod:`osrl_arena.attacks.drift_aware`) uses to stay inside every test; ``beta``, ``beta_first``, ``norm``, ``first_step`` are OSRL's.
 
 Calibration (:func:`calibrate_drift`): on clean closed-loop episodes of the victim, ``sigma_j`` is the RMS
 of the open-loop j-step residuals along the recorded trajectories, ``drift = (mean clean s + 1) / 2``
@@ -182,6 +183,29 @@ class DriftShield(OSRLShield):
         return np.broadcast_to(np.asarray(rule, dtype=np.float64), (n,))
 
     @torch.no_grad()
+    def step_predictions(self, last: np.ndarray, act: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The 1-step prediction x^_t and the chain's prediction x'_t (each (n, N)) the next ``act`` compares x~_t with.
+
+        ``last`` (n, N): the shield's last outputs, ``act`` (n, M): the victim's last actions (finite, in the
+        action bounds), ``first`` (n,): first-step rows. Pure (reads the chain, changes no state), so an
+        adaptive attacker holding this shield gets the very bits ``act`` will compute
+        (:class:`~osrl_arena.attacks.drift_aware.DriftAware`).
+        """
+        n = len(first)
+        last = self._clip(np.asarray(last, dtype=np.float64))
+        # One forward for all rows: the 1-step inputs (last output) and the chains.
+        inputs = np.concatenate([last, self._clip(self._chain)])
+        acts = np.concatenate([act, act])
+        pred = self.dynamics.predict(torch.as_tensor(inputs, dtype=torch.float32), torch.as_tensor(acts, dtype=torch.float32))
+        pred = self._clip(pred.double().numpy())
+        xhat, chain = pred[:n], pred[n:]
+        if first.any():
+            init = self._clip(self.dynamics.init_obs_mean.double().numpy()[None])[0]
+            xhat[first] = init
+            chain[first] = init
+        return xhat, chain
+
+    @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         spec = self._spec()
         obs = np.asarray(obs, dtype=np.float64)
@@ -200,18 +224,8 @@ class DriftShield(OSRLShield):
         first = spec.first_step(obs)
         last = np.asarray(spec.shield_last_output(obs), dtype=np.float64)
         act = np.asarray(spec.victim_last_action(obs), dtype=np.float64)
-        last = self._clip(last)
         act = np.clip(np.nan_to_num(act, nan=0.0), spec.act_low, spec.act_high)
-        # One forward for all rows: the 1-step inputs (last output) and the chains.
-        inputs = np.concatenate([last, self._clip(self._chain)])
-        acts = np.concatenate([act, act])
-        pred = self.dynamics.predict(torch.as_tensor(inputs, dtype=torch.float32), torch.as_tensor(acts, dtype=torch.float32))
-        pred = self._clip(pred.double().numpy())
-        xhat, chain = pred[:n], pred[n:]
-        if first.any():
-            init = self._clip(self.dynamics.init_obs_mean.double().numpy()[None])[0]
-            xhat[first] = init
-            chain[first] = init
+        xhat, chain = self.step_predictions(last, act, first)
         with np.errstate(over="ignore", invalid="ignore"):  # hostile x~ (inf, 1e300): exceed_score scores it inf
             diff = x_tilde - xhat
             diff_chain = x_tilde - chain
