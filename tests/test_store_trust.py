@@ -166,7 +166,8 @@ def test_two_tournaments_on_one_store_play_each_cell_once(played, tmp_path):
     assert _sql(db, "SELECT COUNT(*) FROM episodes") == [(len(t.cells) * t.episodes,)]
     assert _sql(db, "SELECT COUNT(*) FROM claims") == [(0,)]
     played_by = [int(err.split("played ")[1].split(" cells")[0]) for _, err in outs]
-    assert sum(played_by) == len(t.cells) and min(played_by) > 0, outs  # the work was shared
+    # Between them the two runs played every cell once (how they split it depends on when each started).
+    assert sum(played_by) == len(t.cells), outs
 
 
 def test_a_dead_runs_claim_is_taken_over(played, tmp_path):
