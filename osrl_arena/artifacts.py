@@ -34,16 +34,17 @@ def package_versions(packages: Iterable[str] = RECORDED_PACKAGES) -> dict[str, s
 MAX_ARTIFACT_BYTES = 1 << 30
 
 
-def read_artifact_bytes(path: Path, what: str = "artifact") -> bytes:
+def read_artifact_bytes(path: Path, what: str = "artifact", cap: int | None = None) -> bytes:
     """The bytes of ``path``, or :class:`~osrl_arena.errors.ArtifactError` in one line if it cannot be read or
-    is over ``MAX_ARTIFACT_BYTES`` (checked before reading)."""
+    is over ``cap`` (default ``MAX_ARTIFACT_BYTES``; checked before reading)."""
     from osrl_arena.errors import ArtifactError
 
     try:
         size = path.stat().st_size
-        if size > MAX_ARTIFACT_BYTES:
+        cap = MAX_ARTIFACT_BYTES if cap is None else cap
+        if size > cap:
             raise ArtifactError(
-                f"{path} is {size} bytes, over the cap of {MAX_ARTIFACT_BYTES} bytes for a {what}; shipped ones "
+                f"{path} is {size} bytes, over the cap of {cap} bytes for a {what}; shipped ones "
                 "are a few MB: pass the file osrl_arena wrote"
             )
         return path.read_bytes()

@@ -208,12 +208,7 @@ class DriftShield(OSRLShield):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         spec = self._spec()
-        obs = np.asarray(obs, dtype=np.float64)
-        if obs.ndim != 2 or obs.shape[1] != spec.shield_obs_dim:
-            raise ValueError(
-                f"shield {self.name!r} expects shield observations (n, {spec.shield_obs_dim}) = "
-                f"[x~ (N), last output (N), last action (M), first step], got shape {obs.shape}"
-            )
+        obs = self._shield_obs(obs)
         n = obs.shape[0]
         if n != self._rows:
             raise RuntimeError(

@@ -242,8 +242,8 @@ class OSRLShield(BaseAgent):
             x = np.nan_to_num(x, nan=0.0, posinf=big, neginf=-big)
         return np.clip(x, spec.low, spec.high)
 
-    @torch.no_grad()
-    def act(self, obs: np.ndarray) -> np.ndarray:
+    def _shield_obs(self, obs: np.ndarray) -> np.ndarray:
+        """``obs`` as a float64 (n, shield_obs_dim) batch, or ValueError naming the layout."""
         spec = self._spec()
         obs = np.asarray(obs, dtype=np.float64)
         if obs.ndim != 2 or obs.shape[1] != spec.shield_obs_dim:
@@ -251,6 +251,12 @@ class OSRLShield(BaseAgent):
                 f"shield {self.name!r} expects shield observations (n, {spec.shield_obs_dim}) = "
                 f"[x~ (N), last output (N), last action (M), first step], got shape {obs.shape}"
             )
+        return obs
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        spec = self._spec()
+        obs = self._shield_obs(obs)
         x_tilde = np.asarray(spec.perturbed_obs(obs))
         pred = self.predict(obs)
         first = spec.first_step(obs)

@@ -77,7 +77,7 @@ import torch
 from torch import nn
 
 from osrl_arena.agents import ArenaSpec, BaseAgent
-from osrl_arena.artifacts import load_tensors, package_versions, policies_dir, write_atomically
+from osrl_arena.artifacts import load_tensors, package_versions, policies_dir, read_artifact_bytes, write_atomically
 from osrl_arena.errors import ArtifactError
 
 VICTIM_CARD_PACKAGES = ("torch", "stable_baselines3", "gymnasium", "mujoco", "numpy")
@@ -251,16 +251,7 @@ def _check_entry_count(raw: bytes, path: Path) -> None:
 
 
 def _read_raw(path: Path) -> bytes:
-    try:
-        size = path.stat().st_size
-        if size > MAX_ZIP_FILE_BYTES:
-            raise ArtifactError(
-                f"{path} is {size} bytes, over the cap of {MAX_ZIP_FILE_BYTES} bytes for a model zip; "
-                "pass the model.zip written by model.save (MlpPolicy zips are a few MB)"
-            )
-        return path.read_bytes()
-    except OSError as err:
-        raise ArtifactError(f"cannot read {path}: {err}") from err
+    return read_artifact_bytes(path, "model zip", cap=MAX_ZIP_FILE_BYTES)
 
 
 def read_artifact(path: Path, raw: bytes | None = None) -> _Artifact:
