@@ -45,7 +45,8 @@ def _instrumented(attacker, shield, log):
     attacker.act, shield.act = a_act, s_act
 
 
-@pytest.mark.parametrize("cusum", ["budget", "hold"])
+# The budget variant runs by name (pytest -m slow tests/test_drift_aware.py): the default suite keeps hold.
+@pytest.mark.parametrize("cusum", [pytest.param("budget", marks=pytest.mark.slow), "hold"])
 @pytest.mark.parametrize("preset", PRESETS)
 def test_no_test_fires_where_the_box_is_not_empty(preset, cusum):
     from osrl_arena import play_episode
@@ -94,7 +95,9 @@ def test_alarm_rate_on_attacked_steps_is_near_zero_against_osrl_drift():
     assert rates["drift-aware"] <= 0.05 and rates["shield-aware"] > 0.5, rates
 
 
-@pytest.mark.parametrize("preset", PRESETS)
+@pytest.mark.parametrize(
+    "preset", [pytest.param(p, marks=pytest.mark.slow) if p == "osrl-drift" else p for p in PRESETS]
+)
 def test_batched_rows_equal_aec_rows(preset):
     from osrl_arena import play_episode
     from osrl_arena.attacks import make_attacker

@@ -51,6 +51,7 @@ def reference(tmp_path_factory):
     return db, t
 
 
+@pytest.mark.slow  # 35 s; test_the_parent_killed_alone_... covers a SIGKILL and its re-run
 def test_sigkill_at_a_random_point_then_resume_gives_the_uninterrupted_rows(reference, tmp_path):
     ref_db, t = reference
     cfg = tmp_path / "t.toml"
