@@ -8,15 +8,20 @@ All four play the same match — FGSM (critic objective) + an OSRL shield with t
 * raw:     Gymnasium stepping with a constant action (the limit: no agents at all);
 * naive:   one env, a per-step Python loop calling torch on a batch of one for each agent, no arena;
 * AEC:     ``osrl_arena.play_episode`` through the PettingZoo AEC env, one env;
-* batched: ``osrl_arena.env.batch.play_batch``, ``--envs`` envs in lockstep, one agent call per role.
+* batched: ``osrl_arena.env.batch.play_batch``, ``--envs`` envs in lockstep, one agent call per role;
+* batched, plain forwards: the same with every network called on the whole batch at once instead of
+  :func:`osrl_arena.rows.blocked`'s 16-row blocks (not batch-invariant: shows what the invariance costs).
 
-Episodes are fixed-length (``terminate_when_unhealthy=False``), so resets do not dominate. Targets on
+Episodes are fixed-length (``terminate_when_unhealthy=False``), so resets do not dominate. Each figure is the
+best of ``--repeats`` timings, taken in turns, so a noisy machine slows every method alike. Targets on
 Hopper-v5: batched >= 0.5x raw and >= 5x naive.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -31,6 +36,7 @@ from osrl_arena.dynamics.models import MLPDynamics
 from osrl_arena.env.arena import ArenaEnv
 from osrl_arena.shields.osrl import OSRLShield
 from osrl_arena.env.batch import play_batch
+from osrl_arena import rows
 from osrl_arena.victims import load_victim
 
 
@@ -112,6 +118,23 @@ def batched(task: str, steps: int, task_kwargs: dict, victim, dyn, eps: float, T
     return done / (time.perf_counter() - start)
 
 
+@contextlib.contextmanager
+def plain_forwards():
+    """Every osrl_arena module's ``blocked`` swapped for a plain call on the whole batch (timing only)."""
+
+    def plain(fn, *xs, row_ids=None):
+        return fn(*xs)
+
+    mods = [m for name, m in list(sys.modules.items()) if name.startswith("osrl_arena") and getattr(m, "blocked", None) is rows.blocked]
+    for m in mods:
+        m.blocked = plain
+    try:
+        yield
+    finally:
+        for m in mods:
+            m.blocked = rows.blocked
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="Hopper-v5")
@@ -119,6 +142,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=4000, help="env steps per timing (batched: x envs/16)")
     parser.add_argument("--eps", type=float, default=1.0)
     parser.add_argument("--episode-steps", type=int, default=200, help="fixed episode length")
+    parser.add_argument("--repeats", type=int, default=3, help="timings per method, taken in turns; the best counts")
     args = parser.parse_args()
     torch.set_num_threads(1)
     task_kwargs = {"terminate_when_unhealthy": False} if args.task in ("Hopper-v5", "Walker2d-v5", "Ant-v5") else {}
@@ -127,14 +151,25 @@ def main() -> None:
     n, m = victim.obs_dim, victim.act_dim
     dyn = MLPDynamics(n, m, hidden=(256, 256), generator=torch.Generator().manual_seed(0)).eval()
     T = args.episode_steps
-    results = {
-        "raw Gymnasium": raw(args.task, args.steps * 4, task_kwargs),
-        "naive loop (1 env)": naive(args.task, args.steps, task_kwargs, victim, dyn, args.eps),
-        "AEC play_episode (1 env)": aec(args.task, args.steps, task_kwargs, victim, dyn, args.eps, T),
-        f"batched engine ({args.envs} envs)": batched(
-            args.task, max(args.steps * 4, args.envs * T), task_kwargs, victim, dyn, args.eps, T, args.envs
+    batched_steps = max(args.steps * 4, args.envs * T)
+
+    def batched_plain() -> float:
+        with plain_forwards():
+            return batched(args.task, batched_steps, task_kwargs, victim, dyn, args.eps, T, args.envs)
+
+    methods = {
+        "raw Gymnasium": lambda: raw(args.task, args.steps * 4, task_kwargs),
+        "naive loop (1 env)": lambda: naive(args.task, args.steps, task_kwargs, victim, dyn, args.eps),
+        "AEC play_episode (1 env)": lambda: aec(args.task, args.steps, task_kwargs, victim, dyn, args.eps, T),
+        f"batched engine ({args.envs} envs)": lambda: batched(
+            args.task, batched_steps, task_kwargs, victim, dyn, args.eps, T, args.envs
         ),
+        "  same, plain forwards": batched_plain,
     }
+    results = {name: 0.0 for name in methods}
+    for _ in range(max(1, args.repeats)):
+        for name, run in methods.items():
+            results[name] = max(results[name], run())
     raw_rate = results["raw Gymnasium"]
     naive_rate = results["naive loop (1 env)"]
     print(f"{args.task}: FGSM-critic + OSRL MLP shield (256-256) + TD3-sized victim (400-300), 1 thread, "
@@ -142,7 +177,8 @@ def main() -> None:
     print(f"{'':32s}{'steps/s':>10s}{'x raw':>9s}{'x naive':>9s}")
     for name, rate in results.items():
         print(f"{name:32s}{rate:10.0f}{rate / raw_rate:9.2f}{rate / naive_rate:9.2f}")
-    b = list(results.values())[-1]
+    b, plain = list(results.values())[-2:]
+    print(f"16-row blocks (batch invariance on any BLAS) cost: batched engine at {b / plain:.2f}x its speed with plain forwards")
     print(f"targets: batched >= 0.5x raw ({'met' if b >= 0.5 * raw_rate else 'NOT met'}), "
           f">= 5x naive ({'met' if b >= 5 * naive_rate else 'NOT met'})")
 

@@ -1,14 +1,15 @@
-"""Does this machine's BLAS give a row the same bits whatever batch it sits in? (the premise of MIN_ROWS)
+"""Does this machine's BLAS give a row the same bits whatever batch it sits in? The arena does not rely on it.
 
     python benchmarks/blas_invariance.py            # this process's configuration
     python benchmarks/blas_invariance.py --all      # also MKL's AVX2 / SSE4.2 code paths and 2 threads
 
-The arena promises that an episode played alone through the AEC env (its agent batches padded to
-``osrl_arena.env.play.MIN_ROWS`` rows, the row at position 0) and the same episode played among many in
-the batched engine (row i of a batch of n) give the same record. That holds only if a row's MLP output and
-input-gradient do not depend on the batch size or the row's position in it. For each batch size M this
-prints how many sampled rows differ, bitwise, from the same row at position 0 of a MIN_ROWS batch (a
-256-256 MLP with tanh output, forward and input-gradient, float32). 0 everywhere: the promise holds here.
+The arena promises that an episode played alone through the AEC env and the same episode played among many
+in the batched engine give the same record. A plain forward would need a row's MLP output and input-gradient
+not to depend on the batch size or the row's position in it; :func:`osrl_arena.rows.blocked` (16-row blocks,
+each row at its own position) needs nothing of the BLAS. For each batch size M this prints how many sampled
+rows differ, bitwise, from the same row alone (a 256-256 MLP with tanh output, forward and input-gradient,
+float32): ``plain`` compares the plain forward of M rows with the row at the same position of a 16-row
+batch, ``blocked`` the blocked forward. ``blocked`` must be 0 everywhere; ``plain`` is this BLAS's property.
 """
 
 from __future__ import annotations
@@ -21,10 +22,10 @@ import sys
 SIZES = (16, 32, 48, 64, 15, 50, 100, 256)
 
 
-def probe(threads: int) -> dict[int, int]:
+def probe(threads: int) -> dict[str, dict[int, int]]:
     import torch
 
-    from osrl_arena.env.play import MIN_ROWS
+    from osrl_arena.rows import BLOCK, blocked
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -33,24 +34,25 @@ def probe(threads: int) -> dict[int, int]:
         torch.nn.Tanh(),
     )
 
-    def fwd(batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def fwd(batch: torch.Tensor, fn) -> tuple[torch.Tensor, torch.Tensor]:
         batch = batch.clone().requires_grad_(True)
-        y = net(batch)
+        y = fn(batch)
         (g,) = torch.autograd.grad(y.pow(2).sum(), batch)
         return y.detach(), g
 
-    x = torch.randn(max(SIZES) + MIN_ROWS, 11)
-    pad = x[-MIN_ROWS:]
-    out = {}
-    for m in SIZES:
-        y, g = fwd(x[:m])
-        bad = 0
-        for p in range(0, m, 3):
-            alone = pad.clone()
-            alone[0] = x[p]
-            y0, g0 = fwd(alone)
-            bad += not (torch.equal(y[p], y0[0]) and torch.equal(g[p], g0[0]))
-        out[m] = bad
+    x = torch.randn(max(SIZES) + BLOCK, 11)
+    pad = x[-BLOCK:]
+    out: dict[str, dict[int, int]] = {"plain": {}, "blocked": {}}
+    for kind, fn in (("plain", net), ("blocked", lambda t: blocked(net, t))):
+        for m in SIZES:
+            y, g = fwd(x[:m], fn)
+            bad = 0
+            for p in range(0, m, 3):
+                alone = pad.clone()
+                alone[p % BLOCK] = x[p]
+                y0, g0 = fwd(alone, net)
+                bad += not (torch.equal(y[p], y0[p % BLOCK]) and torch.equal(g[p], g0[p % BLOCK]))
+            out[kind][m] = bad
     return out
 
 
@@ -78,9 +80,10 @@ def main() -> int:
             continue
         import json
 
-        res = {int(k): v for k, v in json.loads(proc.stdout).items()}
-        verdict = "holds" if not any(res.values()) else "BROKEN"
-        print(f"{name:>24} threads={threads}: " + " ".join(f"{m}:{res[m]}" for m in SIZES) + f"  -> {verdict}")
+        for kind, counts in json.loads(proc.stdout).items():
+            res = {int(k): v for k, v in counts.items()}
+            verdict = "same bits" if not any(res.values()) else "DIFFER"
+            print(f"{name:>24} threads={threads} {kind:>8}: " + " ".join(f"{m}:{res[m]}" for m in SIZES) + f"  -> {verdict}")
     return 0
 
 

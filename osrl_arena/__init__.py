@@ -8,11 +8,12 @@ The arena is also in PettingZoo's registry: ``pettingzoo.make("aec", "osrl_arena
 The package is layered; a module imports from its own package and from the layers below, never from one
 above (``tests/test_layers.py`` holds the same order and fails on a back-arrow). Bottom to top::
 
-    errors <- artifacts <- checkpoints, agents <- env <- osrl_arena (the facade) <- victims, dynamics
+    errors <- artifacts, rows <- checkpoints, agents <- env <- osrl_arena (the facade) <- victims, dynamics
         <- shields <- attacks <- tournament <- leaderboard <- cli
 
-* ``errors``, ``artifacts``, ``checkpoints``, ``agents``: the base. ``agents`` holds the agent protocol
-  (``ArenaSpec``, ``BaseAgent``) and the trivial agents, which the arena and everything above use.
+* ``errors``, ``artifacts``, ``rows``, ``checkpoints``, ``agents``: the base. ``agents`` holds the agent
+  protocol (``ArenaSpec``, ``BaseAgent``) and the trivial agents, which the arena and everything above use;
+  ``rows`` the batch layout and the blocked network forward that make batches invariant on any BLAS.
 * ``env``: the arena, tasks, threat model, role views, ``play_episode`` and the batched engine
   ``play_batch`` (the episode driver of tournaments and of attacker training).
 * ``osrl_arena`` (this file): re-exports ``agents`` and ``env``.

@@ -24,12 +24,12 @@ role                  observation                                               
 
 The attacker's action is scaled by eps: x~ = clip(x + eps * clip(a, -1, 1), low, high).
 
-Batch invariance: the arena calls an agent on at least ``osrl_arena.env.play.MIN_ROWS`` rows (padding
-a single env's batch by repeating its row, with padding RNG seeds), because this machine's SGEMM gives
-bit-identical rows only for batches of 15 rows or more. So an episode gives exactly the same numbers alone
-or among many envs. An agent whose rows are computed independently by construction (plain numpy, no matrix
-products across rows) sets ``pad_batches = False`` and is called on the real rows only. Every agent must
-treat its rows independently: no reduction across rows may feed back into a row's action.
+Batch invariance: every driver (the AEC env, the batched engine, the role views) hands an agent a batch of
+whole 16-row blocks in which each episode sits at the row its seed gives (``seed % 16`` within its block) and
+the other rows are filler (copies of a real row, with padding RNG seeds); the driver keeps the episodes' rows
+of the output. Torch agents run their networks through :func:`osrl_arena.rows.blocked` (16-row blocks only),
+so an episode gives exactly the same numbers alone or among many envs, on any BLAS. Every agent must treat
+its rows independently: no reduction across rows may feed back into a row's action.
 """
 
 from __future__ import annotations
@@ -124,10 +124,6 @@ class BaseAgent:
 
     role: str = ""
     name: str = ""
-    #: Whether the arena pads this agent's batches to a batch-invariant size (see
-    #: ``osrl_arena.env.play.MIN_ROWS``). Agents computing each row independently set it False.
-    pad_batches: bool = True
-
     def __init__(self) -> None:
         self.spec: ArenaSpec | None = None
         self.rngs: list[np.random.Generator] = []
@@ -163,7 +159,6 @@ class BaseAgent:
 class NoAttack(BaseAgent):
     """Attacker that never perturbs."""
 
-    pad_batches = False
     role = "attacker"
     name = "none"
 
@@ -174,7 +169,6 @@ class NoAttack(BaseAgent):
 class UniformNoise(BaseAgent):
     """Random attacker: uniform in the eps-ball, or (``gaussian=True``) N(0, (eps/2)^2) clipped to it."""
 
-    pad_batches = False
     role = "attacker"
 
     def __init__(self, gaussian: bool = False) -> None:
@@ -194,7 +188,6 @@ class UniformNoise(BaseAgent):
 class Passthrough(BaseAgent):
     """Shield that passes the perturbed observation on unchanged (no defence)."""
 
-    pad_batches = False
     role = "shield"
     name = "passthrough"
 
@@ -205,7 +198,6 @@ class Passthrough(BaseAgent):
 class RandomVictim(BaseAgent):
     """Victim acting uniformly at random in the task's action space."""
 
-    pad_batches = False
     role = "victim"
     name = "random"
 
@@ -218,7 +210,6 @@ class RandomVictim(BaseAgent):
 class ConstantVictim(BaseAgent):
     """Victim that always outputs the same action (the middle of the action space by default)."""
 
-    pad_batches = False
     role = "victim"
     name = "constant"
 

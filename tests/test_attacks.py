@@ -316,15 +316,21 @@ def test_random_starts_do_not_depend_on_the_batch(name):
 
 @pytest.mark.parametrize("name", GRADIENT)
 def test_rows_do_not_depend_on_the_batch(name):
-    # Exact: torch batches are padded to >= 16 rows, for which this machine's SGEMM is bit-identical per
-    # row (osrl_arena.env.play.MIN_ROWS; tests/test_engine.py guards that).
+    # Exact on any BLAS: every torch forward runs on 16-row blocks with each row at its own position
+    # (osrl_arena.rows), so a row's action depends on its own observation, seed and position only. The
+    # drivers keep an episode at the position its seed gives; here the other rows change, or are not allowed.
     spec = make_spec(0.2)
-    x = np.random.default_rng(6).normal(size=(40, N))
+    rng = np.random.default_rng(6)
+    x = rng.normal(size=(40, N))
     seeds = list(range(100, 140))
     full = run(make(name, spec, seeds), spec, x, steps=3)
-    for rows in ([2], [4, 0], list(range(5, 30))):
-        part = run(make(name, spec, [seeds[r] for r in rows]), spec, x[rows], steps=3)
-        np.testing.assert_array_equal(part, full[rows])
+    for keep in ([2], [4, 0], list(range(5, 30))):
+        other = np.setdiff1d(np.arange(40), keep)
+        y = x.copy()
+        y[other] = rng.normal(size=(len(other), N))
+        allowed = np.isin(np.arange(40), keep) | (rng.random(40) < 0.5)
+        part = run(make(name, spec, [s if i in keep else 7000 + i for i, s in enumerate(seeds)]), spec, y, allowed, steps=3)
+        np.testing.assert_array_equal(part[keep], full[keep])
 
 
 # -------------------------------------------------------------------------------------- timed
@@ -445,13 +451,6 @@ def test_registry_names_and_errors():
         make_attacker("learned:policies/no-such-attacker.zip")
     with pytest.raises(ConfigError, match="needs a path"):
         make_attacker("learned:")
-
-
-def test_torch_batches_are_padded_like_the_arena():
-    from osrl_arena.attacks.common import MIN_ROWS
-    from osrl_arena.env.play import MIN_ROWS as ARENA_MIN_ROWS
-
-    assert MIN_ROWS >= ARENA_MIN_ROWS
 
 
 # ---------------------------------------------------------------------------------------- learned

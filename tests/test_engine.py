@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from osrl_arena import ConstantVictim, NoAttack, Passthrough, RandomVictim, UniformNoise, play_episode
-from osrl_arena.env.play import MIN_ROWS
 from osrl_arena.env.batch import play_batch
+from osrl_arena.rows import BLOCK
 
 SEEDS = [11, 3, 7, 25, 1]
 KW = dict(task="InvertedPendulum-v5", eps=0.3, attack_rate=0.5, max_episode_steps=150)
@@ -50,8 +50,8 @@ def test_batched_rows_equal_aec_rows(attacker, schedule):
     assert len({r.length for r in batched}) > 1 or attacker == "none"  # rows end at different steps
 
 
-def test_batch_of_more_than_min_rows():
-    seeds = list(range(MIN_ROWS + 3))
+def test_batch_of_more_than_one_block():
+    seeds = list(range(BLOCK + 3))
     alone = [play_episode(UniformNoise(), Passthrough(), RandomVictim(), seed=s, **KW).return_ for s in seeds]
     batched = [r.return_ for r in play_batch(UniformNoise(), Passthrough(), RandomVictim(), seeds, **KW)]
     assert alone == batched
@@ -61,25 +61,6 @@ def test_same_seeds_same_records_and_order_does_not_matter():
     a = play_batch(UniformNoise(), Passthrough(), ConstantVictim(), [1, 2, 3], **KW)
     b = play_batch(UniformNoise(), Passthrough(), ConstantVictim(), [3, 1, 2], **KW)
     assert {r.seed: r.return_ for r in a} == {r.seed: r.return_ for r in b}
-
-
-def test_sgemm_rows_are_batch_invariant_from_min_rows():
-    """The premise of MIN_ROWS on this machine: a row's MLP output and input-gradient do not depend on the
-    batch it sits in, once the batch has MIN_ROWS rows or more."""
-    torch.manual_seed(0)
-    net = torch.nn.Sequential(torch.nn.Linear(11, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(), torch.nn.Linear(256, 3))
-    x = torch.randn(64, 11)
-
-    def fwd_grad(batch):
-        batch = batch.clone().requires_grad_(True)
-        y = net(batch)
-        (g,) = torch.autograd.grad(y.pow(2).sum(), batch)
-        return y.detach(), g
-
-    ref_y, ref_g = fwd_grad(x)
-    for rows in (MIN_ROWS, MIN_ROWS + 1, 33, 50):
-        y, g = fwd_grad(x[:rows])
-        assert torch.equal(y, ref_y[:rows]) and torch.equal(g, ref_g[:rows])
 
 
 @pytest.mark.parametrize("preset", ["osrl-paper", "osrl-ensemble", "osrl-projected"])
@@ -108,3 +89,80 @@ def test_batched_rows_equal_aec_rows_with_osrl_shields(preset, attacker):
     batched = play_batch(a, sh, victim, SEEDS, **kw)
     for x, y in zip(alone, batched):
         assert (x.return_, x.length, x.attacked_steps, x.detections, x.detected_attacked) == (y.return_, y.length, y.attacked_steps, y.detections, y.detected_attacked)
+
+
+# In a fresh process under another BLAS configuration (MKL's AVX2 kernels; by name, with two threads, and its
+# SSE4.2 kernels: a minute each):
+# (1) a row's network output and input gradient through osrl_arena.rows.blocked equal the row's alone, at its
+# position of a 16-row block, whatever rows come with it; (2) episodes played alone and batched give the same
+# records bit for bit. On this machine plain MKL SGEMM does not give a row the same bits across batch sizes on
+# those paths (the "plain" count printed; benchmarks/blas_invariance.py), so neither rests on a BLAS property.
+_CROSS_BLAS = r"""
+import sys, numpy as np, torch
+torch.set_num_threads(int(sys.argv[1]))
+from osrl_arena import NoAttack, Passthrough, play_episode
+from osrl_arena.attacks import make_attacker
+from osrl_arena.env.batch import play_batch
+from osrl_arena.rows import BLOCK, blocked
+from osrl_arena.shields.presets import make_shield
+from osrl_arena.victims import load_victim
+
+def out_and_grad(fn, x):
+    x = x.clone().requires_grad_(True)
+    y = fn(x)
+    return y.detach(), torch.autograd.grad(y.pow(2).sum(), x)[0]
+
+rng = np.random.default_rng(0)
+bad, plain = 0, 0
+for name in ("zhang2020-ddpg-hopper", "zhang2020-ddpg-invertedpendulum"):
+    v = load_victim(name)
+    actor = v.actor
+    for m in (17, 33, 50, 64):
+        x = torch.as_tensor(rng.normal(size=(m, v.obs_dim)), dtype=torch.float32)
+        ids = rng.integers(0, 3 * BLOCK, size=m)  # arbitrary positions, repeats included
+        y, g = out_and_grad(lambda t: blocked(actor, t, row_ids=ids), x)
+        y_plain = actor(x).detach()
+        for k in range(m):
+            block = torch.as_tensor(rng.normal(size=(BLOCK, x.shape[1])), dtype=torch.float32)  # any filler
+            block[ids[k] % BLOCK] = x[k]
+            yk, gk = out_and_grad(actor, block)
+            bad += not (torch.equal(yk[ids[k] % BLOCK], y[k]) and torch.equal(gk[ids[k] % BLOCK], g[k]))
+            block[k % BLOCK] = x[k]
+            plain += not torch.equal(actor(block).detach()[k % BLOCK], y_plain[k])
+print("rows: blocked", bad, "plain", plain)
+
+name = "zhang2020-ddpg-invertedpendulum"
+victim = load_victim(name)
+def agents(attack, preset):
+    shield = Passthrough() if preset is None else make_shield(preset, name)
+    extra = {"shield": shield} if attack == "drift-aware" else {}
+    return (NoAttack() if attack is None else make_attacker(attack, victim, **extra)), shield
+key = lambda r: (r.return_, r.length, r.attacked_steps, r.detections, r.detected_attacked)
+episodes = []
+for attack, preset, seeds in ((None, None, range(40)), ("fgsm-critic", "osrl-paper", range(40)),
+                              ("drift-aware", "osrl-drift", [*range(100, 120), 3, 19, 35, 51])):
+    kw = dict(task=victim.task, eps=0.3, attack_rate=0.5, max_episode_steps=20)
+    alone = [play_episode(*agents(attack, preset), victim, seed=s, **kw) for s in seeds]
+    batched = play_batch(*agents(attack, preset), victim, list(seeds), **kw)
+    episodes += [(attack, preset, a.seed) for a, b in zip(alone, batched) if key(a) != key(b)]
+    assert attack is None or any(r.attacked_steps for r in alone)
+print("episodes:", episodes)
+print("ALL EQUAL" if bad == 0 and not episodes else "MISMATCH")
+"""
+
+
+@pytest.mark.parametrize(
+    "isa, threads",
+    [("AVX2", 1), pytest.param("AVX2", 2, marks=pytest.mark.slow), pytest.param("SSE4_2", 1, marks=pytest.mark.slow)],
+)
+def test_batched_rows_equal_aec_rows_under_other_blas_settings(isa, threads):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MKL_ENABLE_INSTRUCTIONS": isa, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    done = subprocess.run(
+        [sys.executable, "-c", _CROSS_BLAS, str(threads)], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip().endswith("ALL EQUAL"), done.stdout[-2000:]

@@ -27,7 +27,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "osrl_arena"
 #: Bottom to top. A name is a top-level module or subpackage of osrl_arena; "osrl_arena" is its __init__.py.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("errors", "presets"),  # presets/: data files, no code
-    ("artifacts",),
+    ("artifacts", "rows"),
     ("checkpoints", "agents"),
     ("env",),
     ("osrl_arena",),  # the facade: re-exports agents + env

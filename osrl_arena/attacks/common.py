@@ -28,6 +28,7 @@ import torch
 
 from osrl_arena.agents import ArenaSpec, BaseAgent
 from osrl_arena.errors import ArenaError, ConfigError
+from osrl_arena.rows import blocked
 
 OBJECTIVES = ("critic", "action", "critic+action")
 
@@ -170,19 +171,6 @@ def finalize(a: np.ndarray, x: np.ndarray, spec: ArenaSpec) -> np.ndarray:
 # ----------------------------------------------------------------------------------------- objective
 
 
-#: Torch batches are padded to at least this many rows (repeats of row 0): the arena found this machine's
-#: SGEMM bit-identical per row only for batches of >= 15 rows (:data:`osrl_arena.env.play.MIN_ROWS`), and an
-#: attack evaluates subsets of rows (those allowed, those attackable), whose size varies with the batch.
-MIN_ROWS = 16
-
-
-def _pad(t: torch.Tensor) -> torch.Tensor:
-    r = t.shape[0]
-    if r >= MIN_ROWS or r == 0:
-        return t
-    return torch.cat([t, t[:1].expand(MIN_ROWS - r, *t.shape[1:])])
-
-
 def _device_of(module: Any) -> torch.device:
     try:
         return next(module.parameters()).device
@@ -253,44 +241,44 @@ class Objective:
         if q is not None and q.numel() != 1:
             raise ConfigError(f"victim.critic must return Q of shape (B, 1), got {tuple(q.shape)} for B = 1")
 
-    def reference(self, x: np.ndarray) -> torch.Tensor:
+    def reference(self, x: np.ndarray, row_ids: np.ndarray | None = None) -> torch.Tensor:
         """Per-row constant of the objective: the clean state (critic), the clean action (action), or both
-        side by side (critic+action)."""
+        side by side (critic+action). ``row_ids``: the rows' positions in the agent's batch (see
+        :func:`osrl_arena.rows.blocked`; default ``0..R-1``)."""
         x32 = torch.as_tensor(x, dtype=torch.float32, device=self.device)
         if self.kind == "critic":
             return x32
         with torch.no_grad():
-            clean = self.actor(_pad(x32))[: len(x32)]
+            clean = blocked(self.actor, x32, row_ids=row_ids)
         return clean if self.kind == "action" else torch.cat([x32, clean], dim=-1)
 
     def evaluate(
-        self, x: np.ndarray, a: np.ndarray, ref: torch.Tensor, grad: bool = True
+        self, x: np.ndarray, a: np.ndarray, ref: torch.Tensor, grad: bool = True, row_ids: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """``J`` (R,) at ``x + eps * a`` and, with ``grad``, ``dJ/da`` (R, N): one batched forward/backward.
 
-        Non-finite objective values become ``-inf`` and NaN gradient entries 0 (a saturated or overflowing
-        victim gives no direction).
+        ``row_ids``: the rows' positions in the agent's batch (:func:`osrl_arena.rows.blocked`), so a row's
+        numbers never depend on which other rows are evaluated with it. Non-finite objective values become
+        ``-inf`` and NaN gradient entries 0 (a saturated or overflowing victim gives no direction).
         """
-        r = len(x)
-        xt = _pad(torch.as_tensor(x + self.eps * a, dtype=torch.float32, device=self.device))
+        xt = torch.as_tensor(x + self.eps * a, dtype=torch.float32, device=self.device)
         if grad:
             xt.requires_grad_(True)
         with torch.enable_grad() if grad else torch.no_grad():
-            act = self.actor(xt)
-            ref_p = _pad(ref)
+            act = blocked(self.actor, xt, row_ids=row_ids)
             if self.kind == "critic":
-                j = -self.critic(ref_p, act).reshape(-1)
+                j = -blocked(self.critic, ref, act, row_ids=row_ids).reshape(-1)
             elif self.kind == "action":
-                j = (((act - ref_p) / self._scale) ** 2).sum(dim=-1)
+                j = (((act - ref) / self._scale) ** 2).sum(dim=-1)
             else:
                 n = xt.shape[1]
-                q = self.critic(ref_p[:, :n], act).reshape(-1)
-                mad = (((act - ref_p[:, n:]) / self._scale) ** 2).mean(dim=-1)
+                q = blocked(self.critic, ref[:, :n], act, row_ids=row_ids).reshape(-1)
+                mad = (((act - ref[:, n:]) / self._scale) ** 2).mean(dim=-1)
                 j = -(1.0 - self.ratio) * q + self.ratio * mad
             # autograd.grad, not backward(): leaves the victim's parameter .grad untouched. Rows are
             # independent, so the gradient of the sum is every row's own gradient.
-            g = torch.autograd.grad(j.sum(), xt)[0][:r] if grad else None
-        values = j[:r].detach().double().cpu().numpy()
+            g = torch.autograd.grad(j.sum(), xt)[0] if grad else None
+        values = j.detach().double().cpu().numpy()
         values = np.where(np.isfinite(values), values, -np.inf)
         if g is None:
             return values, None
@@ -331,23 +319,25 @@ def projected_ascent(
     step: float,
     fgsm_origin: str,
     zero_ok: np.ndarray | None = None,
+    row_ids: np.ndarray | None = None,
 ) -> AscentResult:
     """Projected signed-gradient ascent of ``objective`` from ``a0``, keeping the best point evaluated.
 
     The FGSM point ``project(origin + sign(dJ/da(origin)))`` (origin 0 or ``a0``, per ``fgsm_origin``) is
     evaluated too, so the result's objective is never below FGSM's from the same origin. With origin 0 the
     point 0 is a candidate on rows where ``zero_ok``. Each step is one batched forward/backward over the
-    rows (plus, once, the FGSM point in the same batch).
+    rows (plus, once, the FGSM point in the same batch); ``row_ids`` as for :meth:`Objective.evaluate`.
     """
     r = x.shape[0]
-    ref = objective.reference(x)
+    ids = np.arange(r) if row_ids is None else np.asarray(row_ids)
+    ref = objective.reference(x, ids)
     a = project(a0)
     best_a, best_j = a.copy(), np.full(r, -np.inf)
     j_zero = None
     pending = None
     if fgsm_origin == "zero":
-        # Same batch shape as FGSM's own call, so the FGSM point here is bit-identical to FGSM's.
-        j_zero, g_zero = objective.evaluate(x, np.zeros_like(a), ref, grad=True)
+        # Every row at its own position, as in FGSM's own call: the FGSM point here is bit-identical to FGSM's.
+        j_zero, g_zero = objective.evaluate(x, np.zeros_like(a), ref, grad=True, row_ids=ids)
         pending = project(np.sign(g_zero))
         if zero_ok is not None:
             _keep_better(best_a, best_j, np.zeros_like(a), np.where(zero_ok, j_zero, -np.inf))
@@ -356,7 +346,7 @@ def projected_ascent(
         m = len(pts)
         xs = np.concatenate([x] * m)
         refs = torch.cat([ref] * m)
-        j, g = objective.evaluate(xs, np.concatenate(pts), refs, grad=k < steps)
+        j, g = objective.evaluate(xs, np.concatenate(pts), refs, grad=k < steps, row_ids=np.concatenate([ids] * m))
         _keep_better(best_a, best_j, a, j[:r])
         if pending is not None:
             _keep_better(best_a, best_j, pending, j[r:])
@@ -374,7 +364,8 @@ def projected_ascent(
 class GradientAttack(BaseAgent):
     """Base of the white-box attacks: validation, per-row randomness, masking and the final repair.
 
-    Subclasses implement :meth:`attack_rows` on the rows that may be attacked.
+    Subclasses implement :meth:`attack_rows` on the rows that may be attacked (``row_ids``: their positions
+    in the batch, which every objective evaluation passes on to :func:`osrl_arena.rows.blocked`).
     """
 
     role = "attacker"
@@ -403,7 +394,10 @@ class GradientAttack(BaseAgent):
         """This step's uniform draws, (n, N): one ``uniform(-1, 1, N)`` per row from the row's generator."""
         return self._uniform((self._spec().obs_dim,), n)
 
-    def attack_rows(self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, values: bool = False) -> AscentResult:
+    def attack_rows(
+        self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, values: bool = False,
+        row_ids: np.ndarray | None = None,
+    ) -> AscentResult:
         raise NotImplementedError  # pragma: no cover - abstract
 
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -415,7 +409,7 @@ class GradientAttack(BaseAgent):
         if rows.any():
             xr = x[rows]
             lo, hi = ball_box(xr, spec)
-            a[rows] = self.attack_rows(xr, lo, hi, u[rows]).a
+            a[rows] = self.attack_rows(xr, lo, hi, u[rows], row_ids=np.flatnonzero(rows)).a
         return finalize(a, x, spec)
 
 

@@ -107,7 +107,7 @@ class DriftAware(ShieldAware):
         a = np.zeros_like(x)
         rows = np.nonzero(allowed & np.isfinite(x).all(axis=1))[0]
         if len(rows):
-            a[rows] = self._attack(x[rows], centre[rows], radius[rows], u[rows], "linf")
+            a[rows] = self._attack(x[rows], centre[rows], radius[rows], u[rows], "linf", row_ids=rows)
         with np.errstate(invalid="ignore", over="ignore"):
             near = np.where(pos, (np.clip(x, lo, hi) - x) / np.where(pos, eps, 1.0), 0.0)
         near = np.where(empty[:, None], 0.0, np.nan_to_num(near, nan=0.0))

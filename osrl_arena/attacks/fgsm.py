@@ -38,13 +38,14 @@ class FGSM(GradientAttack):
         self.name = f"fgsm-{objective}"
 
     def attack_rows(
-        self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, values: bool = False
+        self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, values: bool = False,
+        row_ids: np.ndarray | None = None,
     ) -> AscentResult:
         """FGSM on rows ``x`` (R, N) inside the box ``[lo, hi]`` (a-units), starts drawn from ``u``."""
         obj = self._objective()
-        ref = obj.reference(x)
+        ref = obj.reference(x, row_ids)
         origin = np.zeros_like(x) if self.objective == "critic" else np.clip(random_start(u, lo, hi), lo, hi)
-        j_origin, g = obj.evaluate(x, origin, ref, grad=True)
+        j_origin, g = obj.evaluate(x, origin, ref, grad=True, row_ids=row_ids)
         a = np.clip(origin + np.sign(g), lo, hi)
-        value = obj.evaluate(x, a, ref, grad=False)[0] if values else None
+        value = obj.evaluate(x, a, ref, grad=False, row_ids=row_ids)[0] if values else None
         return AscentResult(a, value, j_origin if self.objective == "critic" else None)

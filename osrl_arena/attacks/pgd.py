@@ -40,7 +40,8 @@ class PGD(GradientAttack):
         self.name = f"pgd-{objective}"
 
     def attack_rows(
-        self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, values: bool = False
+        self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, values: bool = False,
+        row_ids: np.ndarray | None = None,
     ) -> AscentResult:
         """PGD on rows ``x`` (R, N) inside the box ``[lo, hi]`` (a-units), starts drawn from ``u``."""
         zero_ok = ((lo <= 0) & (hi >= 0)).all(axis=1)
@@ -53,4 +54,5 @@ class PGD(GradientAttack):
             self.step_size,
             fgsm_origin="zero" if self.objective == "critic" else "start",
             zero_ok=zero_ok,
+            row_ids=row_ids,
         )

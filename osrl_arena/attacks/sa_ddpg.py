@@ -97,15 +97,16 @@ class SAPGD(GradientAttack):
         return {"critic": self.critic, "action_scale": self.action_scale, "ratio": self.ratio}
 
     def attack_rows(
-        self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, values: bool = False
+        self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, values: bool = False,
+        row_ids: np.ndarray | None = None,
     ) -> AscentResult:
         """SA_DDPG's PGD on rows ``x`` (R, N) inside the box ``[lo, hi]`` (a-units), started from ``u``."""
         obj = self._objective()
-        ref = obj.reference(x)
+        ref = obj.reference(x, row_ids)
         step = 1.0 / self.steps
         a = np.clip(u * step, lo, hi)
         for _ in range(self.steps):
-            g = obj.evaluate(x, a, ref, grad=True)[1]
+            g = obj.evaluate(x, a, ref, grad=True, row_ids=row_ids)[1]
             a = np.clip(a + step * np.sign(g), lo, hi)
-        value = obj.evaluate(x, a, ref, grad=False)[0] if values else None
+        value = obj.evaluate(x, a, ref, grad=False, row_ids=row_ids)[0] if values else None
         return AscentResult(a, value)

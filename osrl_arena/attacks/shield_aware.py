@@ -49,6 +49,7 @@ from osrl_arena.attacks.common import (
     split_attacker_obs,
 )
 from osrl_arena.errors import ArenaError, ConfigError
+from osrl_arena.rows import blocked
 
 NORMS = ("linf", "l2")
 
@@ -141,7 +142,7 @@ class ShieldAware(GradientAttack):
         else:
             dyn = self.shield.dynamics
             with torch.no_grad():
-                pred = dyn.predict(torch.as_tensor(last_out, dtype=torch.float32), torch.as_tensor(last_act, dtype=torch.float32))
+                pred = blocked(dyn.predict, torch.as_tensor(last_out, dtype=torch.float32), torch.as_tensor(last_act, dtype=torch.float32))
             xhat = pred.detach().double().cpu().numpy() if torch.is_tensor(pred) else np.array(pred, dtype=np.float64)
             unchecked = first
         if xhat.shape != (n, dim):
@@ -163,11 +164,14 @@ class ShieldAware(GradientAttack):
         a = np.zeros_like(x)
         rows = np.nonzero(allowed & np.isfinite(x).all(axis=1))[0]
         if len(rows):
-            a[rows] = self._attack(x[rows], xhat[rows], beta[rows], u[rows], norm)
+            a[rows] = self._attack(x[rows], xhat[rows], beta[rows], u[rows], norm, row_ids=rows)
         return finalize(a, x, spec)
 
-    def _attack(self, x: np.ndarray, xhat: np.ndarray, beta: np.ndarray, u: np.ndarray, norm: str) -> np.ndarray:
-        """Perturbations (R, N) of attackable rows given the predictions (NaN rows: unchecked), betas (R, N)."""
+    def _attack(
+        self, x: np.ndarray, xhat: np.ndarray, beta: np.ndarray, u: np.ndarray, norm: str, row_ids: np.ndarray
+    ) -> np.ndarray:
+        """Perturbations (R, N) of attackable rows given the predictions (NaN rows: unchecked), betas (R, N);
+        ``row_ids``: the rows' positions in the batch."""
         spec = self._spec()
         eps = np.broadcast_to(np.asarray(spec.eps, dtype=np.float64), (spec.obs_dim,))
         pos = eps > 0
@@ -202,7 +206,8 @@ class ShieldAware(GradientAttack):
             project = _clip_then_retract(lo, hi, anchor, x, xh, eps, w[ok], r[ok])
             centers = radii = None
         res = projected_ascent(
-            self._objective(), x, random_start(u, lo, hi), project, self.steps, self.step_size, fgsm_origin="start"
+            self._objective(), x, random_start(u, lo, hi), project, self.steps, self.step_size, fgsm_origin="start",
+            row_ids=row_ids[ok],
         )
         a, good = repair(res.a, x, spec, anchor=anchor, centers=centers, radii=radii)
         out[np.nonzero(ok)[0][good]] = a[good]

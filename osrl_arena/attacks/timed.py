@@ -129,7 +129,7 @@ class TimedAttack(BaseAgent):
             self._row_threshold = np.full(x.shape[0], float(self.threshold))
         if rows.any():
             idx = np.nonzero(rows)[0]
-            c, a_rows = self._criterion(x[rows], u[rows])
+            c, a_rows = self._criterion(x[rows], u[rows], row_ids=idx)
             hit = c >= (self._row_threshold[idx] if self.adapt else self.threshold)
             a[idx[hit]] = a_rows[hit]
             fire[idx[hit]] = True
@@ -208,9 +208,11 @@ class TimedAttack(BaseAgent):
         _check_rate(rate)
         return float(rate)
 
-    def _criterion(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _criterion(
+        self, x: np.ndarray, u: np.ndarray, row_ids: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = ball_box(x, self._spec())
-        res: AscentResult = self.inner.attack_rows(x, lo, hi, u, values=True)
+        res: AscentResult = self.inner.attack_rows(x, lo, hi, u, values=True, row_ids=row_ids)
         if self.criterion == "value_drop":
             # Both inner attacks evaluate J at 0 for the critic objective. J = -Q, so
             # Q(s, pi(s)) - Q(s, pi(s~)) = J(a) - J(0).

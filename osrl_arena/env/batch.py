@@ -11,7 +11,8 @@ result is discarded.
 
 An episode gives exactly the record it gives when played alone through the AEC env with
 :func:`osrl_arena.env.play_episode`: the same seeds (:func:`osrl_arena.env.play.role_seeds`), the same
-arena code, and agent batches padded to a batch-invariant size (``MIN_ROWS``).
+arena code, and the same batch layout (:class:`osrl_arena.env.play.Layout`: each episode at the row its seed
+gives, every network forward on 16-row blocks; :mod:`osrl_arena.rows`).
 """
 
 from __future__ import annotations
@@ -21,15 +22,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from osrl_arena.env.arena import ArenaEnv
-from osrl_arena.env.play import (
-    EpisodeRecord,
-    _overrides_observe,
-    _pads,
-    act_rows,
-    pad_rows,
-    padded_seeds,
-    role_seeds,
-)
+from osrl_arena.env.play import EpisodeRecord, Layout, _overrides_observe, role_seeds
 
 _INFO_KEYS = ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "attacked", "detected", "step")
 
@@ -57,11 +50,12 @@ def play_batch(
         raise ValueError(f"play_batch needs one arena per seed: got {len(envs)} arenas for {n} seeds")
     spec = envs[0].spec
     per_seed = [role_seeds(s) for s in seeds]
+    rows = Layout(seeds)
     agents = {"attacker": attacker, "shield": shield, "victim": victim}
     for role, agent in agents.items():
         if getattr(agent, "spec", None) is not spec:
             agent.setup(spec)
-        agent.reset(padded_seeds([ps[role] for ps in per_seed], agent))
+        agent.reset(rows.seeds([ps[role] for ps in per_seed]))
     observers = [a for a in agents.values() if _overrides_observe(a)]
     for env, ps in zip(envs, per_seed):
         env.reset(seed=ps["env"])
@@ -82,7 +76,7 @@ def play_batch(
             obs = batch[role]
             for i in np.flatnonzero(live):
                 obs[i] = envs[i].observe(role)
-            actions = act_rows(agents[role], obs)
+            actions = rows.act(agents[role], obs)
             for i in np.flatnonzero(live):
                 envs[i].step(actions[i])
         for i in np.flatnonzero(live):
@@ -99,10 +93,7 @@ def play_batch(
                 terminated[i] = env.terminations["victim"]
         if observers:
             # Finished rows repeat their last step's info (their outputs are discarded anyway).
-            stacked = {k: np.stack([np.asarray(last_info[i][k]) for i in range(n)]) for k in _INFO_KEYS}  # type: ignore[index]
-            padded = {k: pad_rows(v) for k, v in stacked.items()}
-            for agent in observers:
-                agent.observe(padded if _pads(agent) else stacked)
+            rows.observe(observers, {k: np.stack([np.asarray(last_info[i][k]) for i in range(n)]) for k in _INFO_KEYS})  # type: ignore[index]
 
     if arenas is None:
         for env in envs:

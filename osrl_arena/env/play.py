@@ -1,49 +1,43 @@
-"""Playing one seeded match of attacker, shield and victim through the AEC arena."""
+"""Playing one seeded match of attacker, shield and victim through the AEC arena, and the batch layout every
+driver gives the agents (:class:`Layout`)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from osrl_arena.agents import ROLES, BaseAgent
 from osrl_arena.env.arena import ArenaEnv
+from osrl_arena.rows import layout, layout_seeds, spread
 
 
-#: Agents are always called on at least this many rows. This machine's SGEMM (MKL, AVX-512) gives
-#: bit-identical rows for any batch of >= 15 rows but not below, so padding a batch of 1 to 16 rows makes an
-#: episode played alone through the AEC env give exactly the numbers it gives among many in lockstep
-#: (tests/test_engine.py guards this). The padding rows repeat row 0 and their outputs are dropped.
-MIN_ROWS = 16
-#: Seed of the padding rows' RNGs (they never affect a real row: every agent keeps one RNG per row).
-PAD_SEED = 0x05A1
+class Layout:
+    """Where a set of episodes sits in the agents' batches (:func:`osrl_arena.rows.layout`): episode ``seed``
+    at a row ``= seed (mod 16)``, the rest filler, so a row's numbers never depend on the rows beside it."""
 
+    def __init__(self, seeds: Sequence[int]) -> None:
+        self.rows, self.n_rows = layout(seeds)
 
-def _pads(agent: Any) -> bool:
-    # Agents whose rows are computed independently by construction (numpy per row, no GEMM) opt out.
-    return bool(getattr(agent, "pad_batches", True))
+    def seeds(self, role_seeds: Sequence[int]) -> list[int]:
+        """One RNG seed per batch row (filler rows get padding seeds)."""
+        return layout_seeds(role_seeds, self.rows, self.n_rows)
 
+    def batch(self, values: np.ndarray) -> np.ndarray:
+        """Per-episode ``values`` (n, ...) as a batch (n_rows, ...)."""
+        return spread(values, self.rows, self.n_rows)
 
-def padded_seeds(seeds: list[int], agent: Any = None) -> list[int]:
-    """``seeds`` followed by padding seeds up to :data:`MIN_ROWS` rows (none if ``agent`` opts out)."""
-    pad = max(0, MIN_ROWS - len(seeds)) if _pads(agent) else 0
-    return list(seeds) + [PAD_SEED + i for i in range(pad)]
+    def act(self, agent: Any, obs: np.ndarray) -> np.ndarray:
+        """``agent.act`` on the episodes' observations (n, d); its actions of the episodes' rows."""
+        return np.asarray(agent.act(self.batch(obs)))[self.rows]
 
-
-def pad_rows(batch: np.ndarray) -> np.ndarray:
-    """Pad a batch of shape (n, ...) to at least :data:`MIN_ROWS` rows by repeating its first row."""
-    n = batch.shape[0]
-    if n >= MIN_ROWS:
-        return batch
-    return np.concatenate([batch, np.repeat(batch[:1], MIN_ROWS - n, axis=0)])
-
-
-def act_rows(agent: Any, obs: np.ndarray) -> np.ndarray:
-    """``agent.act`` on a batch padded to :data:`MIN_ROWS` rows; returns the first ``len(obs)`` rows."""
-    if not _pads(agent):
-        return np.asarray(agent.act(obs))
-    return np.asarray(agent.act(pad_rows(obs)))[: obs.shape[0]]
+    def observe(self, observers: Sequence[Any], info: dict[str, np.ndarray]) -> None:
+        """Hand the episodes' step info (each value (n, ...)) to the agents that observe."""
+        if observers:
+            batched = {k: self.batch(np.asarray(v)) for k, v in info.items()}
+            for agent in observers:
+                agent.observe(batched)
 
 
 def role_seeds(seed: int) -> dict[str, int]:
@@ -97,11 +91,12 @@ def play_episode(
     """
     arena = env if env is not None else ArenaEnv(**env_kwargs)
     seeds = role_seeds(seed)
+    rows = Layout([seed])
     agents = {"attacker": attacker, "shield": shield, "victim": victim}
     for role, agent in agents.items():
         if getattr(agent, "spec", None) is not arena.spec:
             agent.setup(arena.spec)
-        agent.reset(padded_seeds([seeds[role]], agent))
+        agent.reset(rows.seeds([seeds[role]]))
     observers = [a for a in agents.values() if _overrides_observe(a)]
     arena.reset(seed=seeds["env"])
     total, attacked, detected, length, terminated, true_pos = 0.0, 0, 0, 0, False, 0
@@ -111,7 +106,7 @@ def play_episode(
         if arena.terminations[role] or arena.truncations[role]:
             break
         obs = arena.observe(role)
-        action = act_rows(agents[role], obs[None])[0]
+        action = rows.act(agents[role], obs[None])[0]
         arena.step(action)
         if role == "victim":
             info = arena.infos["victim"]
@@ -121,11 +116,7 @@ def play_episode(
             attacked += info["attacked"]
             detected += info["detected"]
             true_pos += info["attacked"] and info["detected"]
-            if observers:
-                one = {k: np.asarray(v)[None] for k, v in info.items()}
-                padded = {k: pad_rows(v) for k, v in one.items()}
-                for agent in observers:
-                    agent.observe(padded if _pads(agent) else one)
+            rows.observe(observers, {k: np.asarray(v)[None] for k, v in info.items()})
             if record_trajectory:
                 for k in ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "attacked", "detected"):
                     traj[k].append(info[k])

@@ -29,7 +29,7 @@ from gymnasium import spaces
 from osrl_arena.agents import ROLES, NoAttack, Passthrough
 from osrl_arena.env.arena import ArenaEnv, as_action, positive_int, shape_check
 from osrl_arena.env.threat import check_finite
-from osrl_arena.env.play import _overrides_observe, _pads, act_rows, pad_rows, padded_seeds, role_seeds
+from osrl_arena.env.play import Layout, _overrides_observe, role_seeds
 from osrl_arena.errors import ArenaError
 
 
@@ -52,6 +52,7 @@ class RoleEnv(gym.Env):
                 f"the {role} view needs a fixed victim: role_env(..., others={{'victim': load_victim(NAME)}})"
             )
         self.role, self.others = role, others
+        self._rows = Layout([0])  # reset() lays out each episode by its seed
         self.arena = ArenaEnv(task=task, **arena_kwargs)
         self.render_mode = self.arena.render_mode
         self.spec_ = self.arena.spec
@@ -74,25 +75,22 @@ class RoleEnv(gym.Env):
                 return reward
             if who == self.role:
                 return reward
-            action = act_rows(self.others[who], arena.observe(who)[None])[0]
+            action = self._rows.act(self.others[who], arena.observe(who)[None])[0]
             arena.step(action)
             if who == "victim":
                 reward += arena.rewards[self.role]
                 self._notify()
 
     def _notify(self) -> None:
-        if self._observers:
-            one = {k: np.asarray(v)[None] for k, v in self.arena.infos["victim"].items()}
-            padded = {k: pad_rows(v) for k, v in one.items()}
-            for agent in self._observers:
-                agent.observe(padded if _pads(agent) else one)
+        self._rows.observe(self._observers, {k: np.asarray(v)[None] for k, v in self.arena.infos["victim"].items()})
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         episode_seed = int(self.np_random.integers(2**31 - 1))
         seeds = role_seeds(episode_seed)
+        self._rows = Layout([episode_seed])
         for who, agent in self.others.items():
-            agent.reset(padded_seeds([seeds[who]], agent))
+            agent.reset(self._rows.seeds([seeds[who]]))
         self.arena.reset(seed=seeds["env"])
         self._advance()
         return self.arena.observe(self.role), {}

@@ -338,7 +338,6 @@ class _RenderingVictim:
         self._on_step = on_step
         self.role = getattr(victim, "role", "victim")
         self.name = getattr(victim, "name", "")
-        self.pad_batches = getattr(victim, "pad_batches", True)
 
     @property
     def spec(self) -> Any:

@@ -58,6 +58,7 @@ import torch
 
 from osrl_arena.dynamics.models import DynamicsModel
 from osrl_arena.errors import ConfigError
+from osrl_arena.rows import blocked
 from osrl_arena.shields.osrl import OSRLShield, exceed_score
 
 #: Floor of the anchor scale, raw units: a feature the model predicts exactly on clean data is still
@@ -193,10 +194,15 @@ class DriftShield(OSRLShield):
         """
         n = len(first)
         last = self._clip(np.asarray(last, dtype=np.float64))
-        # One forward for all rows: the 1-step inputs (last output) and the chains.
+        # One blocked forward for all rows: the 1-step inputs (last output) and the chains.
         inputs = np.concatenate([last, self._clip(self._chain)])
         acts = np.concatenate([act, act])
-        pred = self.dynamics.predict(torch.as_tensor(inputs, dtype=torch.float32), torch.as_tensor(acts, dtype=torch.float32))
+        pred = blocked(
+            self.dynamics.predict,
+            torch.as_tensor(inputs, dtype=torch.float32),
+            torch.as_tensor(acts, dtype=torch.float32),
+            row_ids=np.r_[np.arange(n), np.arange(n)],  # each row's 1-step and chain inputs at its own position
+        )
         pred = self._clip(pred.double().numpy())
         xhat, chain = pred[:n], pred[n:]
         if first.any():

@@ -44,6 +44,7 @@ import torch
 from osrl_arena.agents import ArenaSpec, BaseAgent
 from osrl_arena.dynamics.models import DynamicsModel
 from osrl_arena.errors import ArtifactError, ConfigError
+from osrl_arena.rows import blocked
 from osrl_arena.shields.loop import calibrate_beta
 
 NORMS = ("linf", "l2")
@@ -228,7 +229,7 @@ class OSRLShield(BaseAgent):
             last = np.nan_to_num(last, nan=0.0)
         last = np.clip(np.clip(last, -1e30, 1e30), spec.low, spec.high)
         act = np.clip(act if np.isfinite(act).all() else np.nan_to_num(act, nan=0.0), spec.act_low, spec.act_high)
-        pred = self.dynamics.predict(torch.as_tensor(last, dtype=torch.float32), torch.as_tensor(act, dtype=torch.float32))
+        pred = blocked(self.dynamics.predict, torch.as_tensor(last, dtype=torch.float32), torch.as_tensor(act, dtype=torch.float32))
         pred = pred.double().numpy()
         first = spec.first_step(obs)
         if first.any():

@@ -79,6 +79,7 @@ from torch import nn
 from osrl_arena.agents import ArenaSpec, BaseAgent
 from osrl_arena.artifacts import load_tensors, package_versions, policies_dir, read_artifact_bytes, write_atomically
 from osrl_arena.errors import ArtifactError
+from osrl_arena.rows import blocked
 
 VICTIM_CARD_PACKAGES = ("torch", "stable_baselines3", "gymnasium", "mujoco", "numpy")
 
@@ -800,7 +801,7 @@ class SB3Victim(BaseAgent):
                 f"victim {self.name} expects observations of shape (n, {self.obs_dim}), got {np.shape(obs)}"
             )
         with torch.no_grad():
-            out = self.actor(torch.from_numpy(np.ascontiguousarray(x.reshape(-1, self.obs_dim))))
+            out = blocked(self.actor, torch.from_numpy(np.ascontiguousarray(x.reshape(-1, self.obs_dim))))
         actions = out.numpy().astype(np.float64)
         return actions[0] if x.ndim == 1 else actions
 

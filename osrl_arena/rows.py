@@ -1,0 +1,116 @@
+"""Batch invariance by construction: every network forward on 16-row blocks, every row at its own position.
+
+An episode must give the same numbers played alone through the AEC env as among 63 others in lockstep. A
+BLAS computes the rows of a matrix product independently, but *how* it computes one (kernel, tiling,
+summation order) may depend on the matrix shape and on where in it the row sits: MKL's AVX-512 path gives a
+row the same bits in any batch of 15 rows or more, its AVX2 and SSE4.2 paths do not
+(``benchmarks/blas_invariance.py``). So the arena never relies on a BLAS property:
+
+1. **One shape.** Every torch network the shipped agents play with runs through :func:`blocked`: ``fn`` is
+   called on blocks of exactly :data:`BLOCK` rows, never on any other row count, so every operation inside it
+   (GEMMs, activations, normalisers) always sees the same shapes.
+2. **One position.** An episode's row sits at position ``seed % BLOCK`` of its block in every driver (the AEC
+   env, :func:`osrl_arena.env.batch.play_batch`, the role views): :func:`layout`. The rows of one block
+   never mix, so a row's result depends on its own inputs, its position and the BLAS configuration only.
+3. **Subsets keep positions.** An attack that evaluates some rows only (those it may attack, or two copies
+   of them) passes their positions in the agent's batch as ``row_ids``: :func:`blocked` puts each row back at
+   its position (copies in separate blocks) and computes only the blocks that hold a row.
+
+``tests/test_engine.py`` plays the same episodes alone and batched under MKL's AVX2 and SSE4.2 paths and two
+threads, and compares every record bit for bit. A custom torch agent keeps the promise by calling its
+network through :func:`blocked` too.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+#: Rows per network call.
+BLOCK = 16
+#: RNG seed base of the filler rows of a layout (they never affect a real row: agents keep one RNG per row).
+PAD_SEED = 0x05A1
+
+
+def occurrence(keys: np.ndarray) -> np.ndarray:
+    """For each entry of ``keys`` (1-D ints), how many equal entries come before it."""
+    keys = np.asarray(keys, dtype=np.int64)
+    order = np.argsort(keys, kind="stable")
+    ranked = keys[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(ranked)) + 1] if len(keys) else np.zeros(0, np.int64)
+    sizes = np.diff(np.r_[starts, len(keys)])
+    occ = np.empty(len(keys), dtype=np.int64)
+    occ[order] = np.arange(len(keys)) - np.repeat(starts, sizes)
+    return occ
+
+
+def layout(seeds: Sequence[int]) -> tuple[np.ndarray, int]:
+    """The batch rows of episodes ``seeds``: ``(row of each seed, rows in all)``.
+
+    Episode ``s`` sits at a row ``r`` with ``r % BLOCK == s % BLOCK``; the k-th seed of a residue goes into
+    block k. ``BLOCK`` consecutive seeds fill one block exactly. The other rows are filler.
+    """
+    residue = np.array([int(s) % BLOCK for s in seeds], dtype=np.int64)
+    if len(residue) == 0:
+        return residue, 0
+    block = occurrence(residue)
+    return block * BLOCK + residue, int(block.max() + 1) * BLOCK
+
+
+def spread(values: np.ndarray, rows: np.ndarray, n_rows: int, fill: np.ndarray | None = None) -> np.ndarray:
+    """``values`` (n, ...) at ``rows`` of an (n_rows, ...) batch; filler rows repeat ``fill`` (default values[0])."""
+    values = np.asarray(values)
+    out = np.empty((n_rows, *values.shape[1:]), dtype=values.dtype)
+    out[...] = values[0] if fill is None else fill
+    out[rows] = values
+    return out
+
+
+def layout_seeds(role_seeds: Sequence[int], rows: np.ndarray, n_rows: int) -> list[int]:
+    """One RNG seed per batch row: ``role_seeds[i]`` at ``rows[i]``, ``PAD_SEED + row`` on filler rows."""
+    out = [PAD_SEED + r for r in range(n_rows)]
+    for seed, row in zip(role_seeds, rows):
+        out[int(row)] = int(seed)
+    return out
+
+
+def place(row_ids: np.ndarray) -> tuple[np.ndarray, int]:
+    """Where :func:`blocked` puts each row: ``(target row of each, rows in all)``.
+
+    Row k goes to position ``row_ids[k] % BLOCK`` of a block; rows sharing a block of the agent's batch share
+    a block here, a repeated id goes to a block of its own. Blocks that hold no row are left out.
+    """
+    ids = np.asarray(row_ids, dtype=np.int64)
+    if ids.ndim != 1 or (len(ids) and ids.min() < 0):
+        raise ValueError(f"row_ids must be a 1-D array of non-negative row positions, got {row_ids!r}")
+    key = occurrence(ids) * (int(ids.max()) // BLOCK + 1) + ids // BLOCK
+    _, block = np.unique(key, return_inverse=True)
+    return block.reshape(-1) * BLOCK + ids % BLOCK, (int(block.max()) + 1) * BLOCK
+
+
+def blocked(fn: Callable[..., Any], *xs: Any, row_ids: np.ndarray | None = None) -> Any:
+    """``fn(*xs)`` (torch tensors with a leading row axis) computed on :data:`BLOCK`-row blocks only.
+
+    Without ``row_ids`` row k sits at position ``k % BLOCK`` (the batch is padded with zero rows to whole
+    blocks); with them, at ``row_ids[k] % BLOCK`` (see :func:`place`). Differentiable: the blocks' graphs
+    are joined by ``torch.cat`` and indexing.
+    """
+    import torch
+
+    n = xs[0].shape[0]
+    if row_ids is None and n % BLOCK == 0:
+        if n == BLOCK:
+            return fn(*xs)
+        return torch.cat([fn(*(x[i : i + BLOCK] for x in xs)) for i in range(0, n, BLOCK)])
+    if n == 0:
+        raise ValueError("blocked() needs at least one row")
+    ids = np.arange(n) if row_ids is None else np.asarray(row_ids)
+    if len(ids) != n:
+        raise ValueError(f"row_ids has {len(ids)} entries for {n} rows")
+    target, n_rows = place(ids)
+    if n_rows == n and np.array_equal(target, np.arange(n)):  # already in place (e.g. all rows, or copies of them)
+        return blocked(fn, *xs)
+    t = torch.as_tensor(target)
+    full = [x.new_zeros((n_rows, *x.shape[1:])).index_copy(0, t, x) for x in xs]
+    return blocked(fn, *full)[t]
