@@ -166,3 +166,14 @@ def test_batched_rows_equal_aec_rows_under_other_blas_settings(isa, threads):
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.strip().endswith("ALL EQUAL"), done.stdout[-2000:]
+
+
+def test_an_agent_returning_the_wrong_number_of_rows_is_named():
+    from osrl_arena.errors import ArenaActionError
+
+    class OneRow(UniformNoise):
+        def act(self, obs):
+            return super().act(obs)[:1]
+
+    with pytest.raises(ArenaActionError, match=r"attacker agent 'uniform' returned actions of shape \(1, 4\) for a batch of 16 rows"):
+        play_episode(OneRow(), Passthrough(), ConstantVictim(), seed=0, **KW)

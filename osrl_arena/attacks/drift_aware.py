@@ -35,7 +35,7 @@ detected; with ``replace="projected"`` the perturbation still moves the shield's
 
 Against a plain OSRL shield it is :class:`ShieldAware` (its only test is the 1-step one); against
 passthrough plain PGD. ``linf`` shields only (the drift presets' norm). Deterministic and batched (one
-forward per step for the boxes, padded rows like the shield's).
+forward per step for the boxes, at the rows the shield uses: the same bits as its own).
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ import numpy as np
 
 from osrl_arena.agents import ROLES, BaseAgent
 from osrl_arena.env.arena import ArenaEnv
+from osrl_arena.errors import ArenaActionError
 from osrl_arena.rows import layout, layout_seeds, spread
 
 
@@ -30,7 +31,14 @@ class Layout:
 
     def act(self, agent: Any, obs: np.ndarray) -> np.ndarray:
         """``agent.act`` on the episodes' observations (n, d); its actions of the episodes' rows."""
-        return np.asarray(agent.act(self.batch(obs)))[self.rows]
+        out = np.asarray(agent.act(self.batch(obs)))
+        if out.ndim < 1 or out.shape[0] != self.n_rows:
+            who = getattr(agent, "role", "") or type(agent).__name__
+            raise ArenaActionError(
+                f"{who} agent {getattr(agent, 'name', '') or type(agent).__name__!r} returned actions of shape "
+                f"{out.shape} for a batch of {self.n_rows} rows; act(obs) must return one action per row of obs"
+            )
+        return out[self.rows]
 
     def observe(self, observers: Sequence[Any], info: dict[str, np.ndarray]) -> None:
         """Hand the episodes' step info (each value (n, ...)) to the agents that observe."""
