@@ -44,6 +44,8 @@ from stable_baselines3 import DDPG, SAC, TD3
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise
 
+from osrl_arena.agents import BaseAgent, NoAttack, Passthrough
+from osrl_arena.env.batch import play_batch
 from osrl_arena.env.tasks import get_task
 
 ALGORITHMS = ("ddpg", "sa-ddpg", "td3", "sa-td3", "sac")
@@ -273,21 +275,25 @@ def _resume_model(cfg: VictimTrainConfig, ck: Path, meta: dict[str, Any], env: g
     return model
 
 
+class _TrainingPolicy(BaseAgent):
+    """The SB3 model being trained, as the arena's victim (deterministic ``predict`` on the batch)."""
+
+    role = "victim"
+    name = "training-policy"
+
+    def __init__(self, model: Any) -> None:
+        super().__init__()
+        self.model = model
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return np.asarray(self.model.predict(np.asarray(obs, dtype=np.float32), deterministic=True)[0], dtype=np.float64)
+
+
 def evaluate_policy_returns(model: Any, task: str, episodes: int, seed: int) -> np.ndarray:
-    """Deterministic returns of ``model`` over ``episodes`` episodes seeded ``seed, seed+1, ...``."""
-    env = gym.make(task)
-    returns = []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        done, total = False, 0.0
-        while not done:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-    env.close()
-    return np.asarray(returns)
+    """Deterministic returns of ``model`` over ``episodes`` clean episodes seeded ``seed, seed+1, ...``: the
+    arena's batched engine (:func:`osrl_arena.env.batch.play_batch`) with no attack and no shield."""
+    records = play_batch(NoAttack(), Passthrough(), _TrainingPolicy(model), list(range(seed, seed + episodes)), task=task, eps=0.0)
+    return np.array([r.return_ for r in records])
 
 
 class _Progress(BaseCallback):
