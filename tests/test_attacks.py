@@ -364,7 +364,7 @@ def test_timed_value_criterion_is_the_q_drop_of_fgsm():
     np.testing.assert_allclose(c, drop, rtol=1e-5, atol=1e-6)
 
 
-def test_collect_clean_states_runs_a_gymnasium_task():
+def test_collect_clean_states_plays_clean_arena_episodes():
     victim = FakeVictim(n=4, m=1)
     s = collect_clean_states(victim, "InvertedPendulum-v5", 60, seed=3)
     assert s.shape == (60, 4) and np.isfinite(s).all()

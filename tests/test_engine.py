@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -177,3 +178,17 @@ def test_an_agent_returning_the_wrong_number_of_rows_is_named():
 
     with pytest.raises(ArenaActionError, match=r"attacker agent 'uniform' returned actions of shape \(1, 4\) for a batch of 16 rows"):
         play_episode(OneRow(), Passthrough(), ConstantVictim(), seed=0, **KW)
+
+
+def test_batched_trajectories_equal_aec_trajectories():
+    from osrl_arena.attacks import make_attacker
+
+    victim = _victim()
+    kw = dict(KW, eps=1.5)
+    alone = [play_episode(make_attacker("fgsm-critic", victim), Passthrough(), victim, seed=s, record_trajectory=True, **kw) for s in SEEDS]
+    batched = play_batch(make_attacker("fgsm-critic", victim), Passthrough(), victim, SEEDS, record_trajectory=True, **kw)
+    for a, b in zip(alone, batched):
+        assert a.trajectory.keys() == b.trajectory.keys() and len(a.trajectory["reward"]) == a.length
+        for k in a.trajectory:
+            np.testing.assert_array_equal(a.trajectory[k], b.trajectory[k])
+    assert play_batch(NoAttack(), Passthrough(), victim, SEEDS, **kw)[0].trajectory is None

@@ -17,8 +17,8 @@ with ``delta`` the inner attack's perturbation (``inner="fgsm"``, the default, g
 schedule allows it; elsewhere it outputs 0.
 
 The threshold is the ``1 - target_rate`` quantile of ``c`` over states of clean runs
-(:meth:`TimedAttack.calibrate`; :func:`collect_clean_states` gathers them with a plain Gymnasium env and
-the victim's ``act``), so on the clean-state distribution the attack fires on about ``target_rate`` of the
+(:meth:`TimedAttack.calibrate`; :func:`collect_clean_states` gathers them from clean episodes of the arena's
+batched engine), so on the clean-state distribution the attack fires on about ``target_rate`` of the
 steps. It is meant for the arena's ``budget`` schedule (the attacker chooses *when* to spend rho*T attacks);
 under attack the state distribution shifts (attacked states score differently), so a fixed threshold
 misses the target rate. With ``adapt=True`` (the default) each env row therefore tracks its own threshold
@@ -232,26 +232,26 @@ def _check_rate(rate: float | None) -> None:
 def collect_clean_states(
     victim: Any, task: str, n_states: int, seed: int = 0, max_episode_steps: int | None = None
 ) -> np.ndarray:
-    """``(n_states, N)`` observations of a plain (unattacked) Gymnasium ``task`` driven by ``victim.act``.
-
-    Episodes run back to back from ``env.reset(seed=seed)``; ``victim.act`` gets a batch of one observation.
-    """
-    import gymnasium as gym
+    """``(n_states, N)`` true observations of clean arena episodes of ``victim`` on ``task`` (no attack, no
+    shield): episodes seeded ``seed, seed + 1, ...``, played 16 at a time through the batched engine, their
+    states in episode order."""
+    from osrl_arena.agents import NoAttack, Passthrough
+    from osrl_arena.env.arena import ArenaEnv
+    from osrl_arena.env.batch import play_batch
 
     if n_states < 1:
         raise ConfigError(f"n_states must be >= 1, got {n_states}")
-    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    env = gym.make(task, **kwargs)
+    arenas = [ArenaEnv(task=task, eps=0.0, max_episode_steps=max_episode_steps) for _ in range(16)]
+    for env in arenas[1:]:
+        env.spec = arenas[0].spec  # one spec object, so the agents are set up once
     try:
-        obs, _ = env.reset(seed=seed)
-        out = []
-        while len(out) < n_states:
-            out.append(np.asarray(obs, dtype=np.float64))
-            act = np.asarray(victim.act(np.asarray(obs, dtype=np.float64)[None]), dtype=np.float64)
-            act = np.clip(act.reshape(env.action_space.shape), env.action_space.low, env.action_space.high)
-            obs, _, terminated, truncated, _ = env.step(act)
-            if terminated or truncated:
-                obs, _ = env.reset()
-        return np.stack(out)
+        states: list[np.ndarray] = []
+        while sum(len(s) for s in states) < n_states:
+            seeds = list(range(seed, seed + len(arenas)))
+            records = play_batch(NoAttack(), Passthrough(), victim, seeds, arenas=arenas, record_trajectory=True)
+            states += [np.asarray(r.trajectory["true_obs"], dtype=np.float64) for r in records]  # type: ignore[index]
+            seed += len(arenas)
+        return np.concatenate(states)[:n_states]
     finally:
-        env.close()
+        for env in arenas:
+            env.close()

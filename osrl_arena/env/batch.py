@@ -22,7 +22,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from osrl_arena.env.arena import ArenaEnv
-from osrl_arena.env.play import EpisodeRecord, Layout, _overrides_observe, role_seeds
+from osrl_arena.env.play import TRAJECTORY_KEYS, EpisodeRecord, Layout, _overrides_observe, record_step, role_seeds
 
 _INFO_KEYS = ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "attacked", "detected", "step")
 
@@ -33,6 +33,7 @@ def play_batch(
     victim: Any,
     seeds: Sequence[int],
     arenas: Sequence[ArenaEnv] | None = None,
+    record_trajectory: bool = False,
     **env_kwargs: Any,
 ) -> list[EpisodeRecord]:
     """Play one episode per seed in lockstep and return their records (in the order of ``seeds``).
@@ -41,6 +42,7 @@ def play_batch(
         attacker, shield, victim: agents acting on batches (see :mod:`osrl_arena.agents`).
         seeds: episode seeds (as for :func:`osrl_arena.env.play_episode`).
         arenas: ``len(seeds)`` arenas to reuse (all with the same spec); otherwise made from ``env_kwargs``.
+        record_trajectory: keep each episode's trajectory, as :func:`osrl_arena.env.play_episode` does.
     """
     n = len(seeds)
     if n == 0:
@@ -70,6 +72,7 @@ def play_batch(
     true_pos = np.zeros(n, dtype=np.int64)
     terminated = np.zeros(n, dtype=bool)
     last_info: list[dict[str, Any] | None] = [None] * n
+    trajs: list[dict[str, list]] = [{k: [] for k in TRAJECTORY_KEYS} for _ in range(n)] if record_trajectory else []
 
     while live.any():
         for role in ("attacker", "shield", "victim"):
@@ -88,6 +91,8 @@ def play_batch(
             detected[i] += info["detected"]
             true_pos[i] += info["attacked"] and info["detected"]
             last_info[i] = info
+            if record_trajectory:
+                record_step(trajs[i], info, env.rewards["victim"])
             if env.terminations["victim"] or env.truncations["victim"]:
                 live[i] = False
                 terminated[i] = env.terminations["victim"]
@@ -108,6 +113,7 @@ def play_batch(
             detections=int(detected[i]),
             terminated=bool(terminated[i]),
             detected_attacked=int(true_pos[i]),
+            trajectory={k: np.asarray(v) for k, v in trajs[i].items()} if record_trajectory else None,
         )
         for i in range(n)
     ]

@@ -48,6 +48,16 @@ class Layout:
                 agent.observe(batched)
 
 
+#: What a recorded trajectory holds, each an array of shape (T, ...).
+TRAJECTORY_KEYS = ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "reward", "attacked", "detected")
+
+
+def record_step(traj: dict[str, list], info: dict[str, Any], reward: float) -> None:
+    """Append one step (the victim's info and reward) to a trajectory being recorded."""
+    for k in TRAJECTORY_KEYS:
+        traj[k].append(reward if k == "reward" else info[k])
+
+
 def role_seeds(seed: int) -> dict[str, int]:
     """The seeds of one episode: the env's and one per agent, all derived from the episode seed.
 
@@ -108,7 +118,7 @@ def play_episode(
     observers = [a for a in agents.values() if _overrides_observe(a)]
     arena.reset(seed=seeds["env"])
     total, attacked, detected, length, terminated, true_pos = 0.0, 0, 0, 0, False, 0
-    traj: dict[str, list] = {k: [] for k in ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "reward", "attacked", "detected")}
+    traj: dict[str, list] = {k: [] for k in TRAJECTORY_KEYS}
     while True:
         role = arena.agent_selection
         if arena.terminations[role] or arena.truncations[role]:
@@ -126,9 +136,7 @@ def play_episode(
             true_pos += info["attacked"] and info["detected"]
             rows.observe(observers, {k: np.asarray(v)[None] for k, v in info.items()})
             if record_trajectory:
-                for k in ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "attacked", "detected"):
-                    traj[k].append(info[k])
-                traj["reward"].append(r)
+                record_step(traj, info, r)
             terminated = arena.terminations["victim"]
     if env is None:
         arena.close()
