@@ -99,12 +99,10 @@ def blocked(fn: Callable[..., Any], *xs: Any, row_ids: np.ndarray | None = None)
     import torch
 
     n = xs[0].shape[0]
+    if n == 0 or (row_ids is None and n == BLOCK):
+        return fn(*xs)  # no rows, or exactly one block: one call
     if row_ids is None and n % BLOCK == 0:
-        if n == BLOCK:
-            return fn(*xs)
         return torch.cat([fn(*(x[i : i + BLOCK] for x in xs)) for i in range(0, n, BLOCK)])
-    if n == 0:
-        raise ValueError("blocked() needs at least one row")
     ids = np.arange(n) if row_ids is None else np.asarray(row_ids)
     if len(ids) != n:
         raise ValueError(f"row_ids has {len(ids)} entries for {n} rows")

@@ -87,5 +87,6 @@ def test_blocked_calls_fn_on_full_blocks_only_and_takes_several_inputs():
     ids = np.array([0, 1, 40, 41])  # two used blocks of three: the empty one is not computed
     assert torch.equal(blocked(fn, a[:4], b[:4], row_ids=ids), a[:4] + b[:4])
     assert shapes == [(BLOCK, BLOCK)] * 2
+    assert blocked(fn, a[:0], b[:0]).shape == (0, 2)  # no rows: one plain call
     with pytest.raises(ValueError, match="3 entries for 4 rows"):
         blocked(fn, a[:4], b[:4], row_ids=np.array([0, 1, 2]))
