@@ -45,9 +45,13 @@ def _instrumented(attacker, shield, log):
     attacker.act, shield.act = a_act, s_act
 
 
-# The budget variant runs by name (pytest -m slow tests/test_drift_aware.py): the default suite keeps hold.
-@pytest.mark.parametrize("cusum", [pytest.param("budget", marks=pytest.mark.slow), "hold"])
-@pytest.mark.parametrize("preset", PRESETS)
+# The default suite keeps osrl-drift-projected with cusum="hold"; the other five run by name
+# (pytest -m slow tests/test_drift_aware.py).
+@pytest.mark.parametrize(
+    "preset, cusum",
+    [(p, c) if (p, c) == ("osrl-drift-projected", "hold") else pytest.param(p, c, marks=pytest.mark.slow)
+     for p in PRESETS for c in ("budget", "hold")],
+)
 def test_no_test_fires_where_the_box_is_not_empty(preset, cusum):
     from osrl_arena import play_episode
     from osrl_arena.attacks import make_attacker

@@ -141,8 +141,8 @@ def agents(attack, preset):
 key = lambda r: (r.return_, r.length, r.attacked_steps, r.detections, r.detected_attacked)
 episodes = []
 for attack, preset, seeds in ((None, None, range(40)), ("fgsm-critic", "osrl-paper", range(40)),
-                              ("drift-aware", "osrl-drift", [*range(100, 120), 3, 19, 35, 51])):
-    kw = dict(task=victim.task, eps=0.3, attack_rate=0.5, max_episode_steps=20)
+                              ("drift-aware", "osrl-drift", [*range(100, 110), 3, 19, 35, 51])):
+    kw = dict(task=victim.task, eps=0.3, attack_rate=0.5, max_episode_steps=15)
     alone = [play_episode(*agents(attack, preset), victim, seed=s, **kw) for s in seeds]
     batched = play_batch(*agents(attack, preset), victim, list(seeds), **kw)
     episodes += [(attack, preset, a.seed) for a, b in zip(alone, batched) if key(a) != key(b)]

@@ -25,11 +25,42 @@ def _run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, *args], cwd=REPO, env=ENV, capture_output=True, text=True, timeout=timeout)
 
 
+# ``FILE --help`` for each of a list of files, run as ``python FILE --help`` runs it (``__main__``, the file's
+# folder first on sys.path), but in one process so torch is imported once: JSON {file: [exit code, out, err]}.
+_HELPS = r"""
+import contextlib, io, json, runpy, sys
+out = {}
+for path in sys.argv[1:]:
+    stdout, stderr, code = io.StringIO(), io.StringIO(), 0
+    sys.argv, saved_path = [path, "--help"], list(sys.path)
+    sys.path.insert(0, path.rsplit("/", 1)[0])
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        try:
+            runpy.run_path(path, run_name="__main__")
+        except SystemExit as exit:
+            code = exit.code if isinstance(exit.code, int) else (0 if exit.code is None else 1)
+        except BaseException as err:
+            code, _ = 1, print(repr(err), file=sys.stderr)
+    sys.path[:] = saved_path
+    out[path] = [code, stdout.getvalue(), stderr.getvalue()]
+print(json.dumps(out))
+"""
+
+
 @pytest.fixture(scope="module")
 def helps() -> dict[str, subprocess.CompletedProcess]:
-    """``python FILE --help`` for every file, two at a time (most of each is importing torch)."""
+    """``FILE --help`` for every file: two processes, each running half of the files (see _HELPS)."""
+    import json
+
+    halves = [FILES[0::2], FILES[1::2]]
     with ThreadPoolExecutor(max_workers=2) as pool:
-        return dict(zip(FILES, pool.map(lambda f: _run(f, "--help", timeout=120), FILES)))
+        done = list(pool.map(lambda files: _run("-c", _HELPS, *files, timeout=300), halves))
+    out = {}
+    for proc in done:
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        for path, (code, stdout, stderr) in json.loads(proc.stdout.strip().splitlines()[-1]).items():
+            out[path] = subprocess.CompletedProcess([path, "--help"], code, stdout, stderr)
+    return out
 
 
 def test_the_folders_hold_what_they_should():

@@ -35,7 +35,7 @@ ARENAS = {(s, u): _arena(s, u) for s in ("bernoulli", "burst", "budget") for u i
 
 @pytest.mark.parametrize("eps_unit", ["raw", "std"])
 @pytest.mark.parametrize("schedule", ["bernoulli", "burst", "budget"])
-@settings(max_examples=1000, deadline=None)
+@settings(max_examples=500, deadline=None)  # x 6 variants; tests/test_fuzz_arena.py drives 10^4 hostile steps more
 @given(seed=st.integers(0, 2**31 - 1), steps=st.integers(0, 5), action=arrays(np.float64, N, elements=wild))
 def test_perturbed_obs_stays_in_ball_and_bounds(schedule, eps_unit, seed, steps, action):
     env = ARENAS[(schedule, eps_unit)]

@@ -531,7 +531,7 @@ def test_train_victim_init_from_a_shipped_victim(trained: dict[str, Trained], tm
 
 
 
-@pytest.mark.parametrize("algo", ("sa-ddpg", "sa-td3"))
+@pytest.mark.parametrize("algo", ("sa-ddpg", pytest.param("sa-td3", marks=pytest.mark.slow)))  # 11 s each
 def test_state_adversarial_regulariser(algo: str, tmp_path: Path) -> None:
     """SA-DDPG/SA-TD3 with kappa 0 is exactly SB3's DDPG/TD3; kappa > 0 changes only the actor's update."""
     from stable_baselines3 import DDPG, TD3
