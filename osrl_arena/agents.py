@@ -124,6 +124,7 @@ class BaseAgent:
 
     role: str = ""
     name: str = ""
+
     def __init__(self) -> None:
         self.spec: ArenaSpec | None = None
         self.rngs: list[np.random.Generator] = []
