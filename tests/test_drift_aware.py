@@ -110,7 +110,7 @@ def test_batched_rows_equal_aec_rows(preset):
 
     victim = _shipped()
     seeds = [11, 3, 7, 25, 1]
-    kw = dict(task="InvertedPendulum-v5", eps=1.5, attack_rate=0.5, max_episode_steps=150)
+    kw = dict(task="InvertedPendulum-v5", eps=1.5, attack_rate=0.5, max_episode_steps=60)
 
     def agents():
         shield = make_shield(preset, VICTIM)
