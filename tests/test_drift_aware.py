@@ -102,10 +102,8 @@ def test_alarm_rate_on_attacked_steps_is_near_zero_against_osrl_drift():
 @pytest.mark.parametrize(
     "preset", [pytest.param(p, marks=pytest.mark.slow) if p == "osrl-drift" else p for p in PRESETS]
 )
-def test_batched_rows_equal_aec_rows(preset):
-    from osrl_arena import play_episode
+def test_batched_rows_equal_aec_rows(preset, alone_and_batched):
     from osrl_arena.attacks import make_attacker
-    from osrl_arena.env.batch import play_batch
     from osrl_arena.shields.presets import make_shield
 
     victim = _shipped()
@@ -116,12 +114,7 @@ def test_batched_rows_equal_aec_rows(preset):
         shield = make_shield(preset, VICTIM)
         return make_attacker("drift-aware", victim, shield=shield), shield
 
-    alone = []
-    for s in seeds:
-        a, sh = agents()
-        alone.append(play_episode(a, sh, victim, seed=s, **kw))
-    a, sh = agents()
-    batched = play_batch(a, sh, victim, seeds, **kw)
+    alone, batched = alone_and_batched(agents, victim, seeds, **kw)
     for x, y in zip(alone, batched):
         assert (x.return_, x.length, x.attacked_steps, x.detections, x.detected_attacked) == (
             y.return_, y.length, y.attacked_steps, y.detections, y.detected_attacked

@@ -241,10 +241,8 @@ def _shipped(preset: str = "osrl-drift"):
 
 @pytest.mark.parametrize("preset", ["osrl-drift", "osrl-drift-projected"])
 @pytest.mark.parametrize("attacker", ["fgsm-critic", "shield-aware"])
-def test_batched_rows_equal_aec_rows(attacker, preset):
-    from osrl_arena import play_episode
+def test_batched_rows_equal_aec_rows(attacker, preset, alone_and_batched):
     from osrl_arena.attacks import make_attacker
-    from osrl_arena.env.batch import play_batch
     from osrl_arena.shields.presets import make_shield
 
     victim = _shipped()
@@ -255,12 +253,7 @@ def test_batched_rows_equal_aec_rows(attacker, preset):
         shield = make_shield(preset, VICTIM)
         return make_attacker(attacker, victim, **({"shield": shield} if attacker == "shield-aware" else {})), shield
 
-    alone = []
-    for s in seeds:
-        a, sh = agents()
-        alone.append(play_episode(a, sh, victim, seed=s, **kw))
-    a, sh = agents()
-    batched = play_batch(a, sh, victim, seeds, **kw)
+    alone, batched = alone_and_batched(agents, victim, seeds, **kw)
     for x, y in zip(alone, batched):
         assert (x.return_, x.length, x.attacked_steps, x.detections, x.detected_attacked) == (
             y.return_, y.length, y.attacked_steps, y.detections, y.detected_attacked

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from osrl_arena import ConstantVictim, NoAttack, Passthrough, RandomVictim, UniformNoise, play_episode
 from osrl_arena.env.batch import play_batch
@@ -66,7 +65,7 @@ def test_same_seeds_same_records_and_order_does_not_matter():
 
 @pytest.mark.parametrize("preset", ["osrl-paper", "osrl-ensemble", "osrl-projected"])
 @pytest.mark.parametrize("attacker", ["fgsm-critic", "shield-aware"])
-def test_batched_rows_equal_aec_rows_with_osrl_shields(preset, attacker):
+def test_batched_rows_equal_aec_rows_with_osrl_shields(preset, attacker, alone_and_batched):
     from osrl_arena.attacks import make_attacker
     from osrl_arena.shields.presets import make_shield
 
@@ -82,12 +81,7 @@ def test_batched_rows_equal_aec_rows_with_osrl_shields(preset, attacker):
         return make_attacker(attacker, victim, **kw), shield
 
     kw = dict(KW, eps=1.5, attack_rate=0.5)
-    alone = []
-    for s in SEEDS:
-        a, sh = agents()
-        alone.append(play_episode(a, sh, victim, seed=s, **kw))
-    a, sh = agents()
-    batched = play_batch(a, sh, victim, SEEDS, **kw)
+    alone, batched = alone_and_batched(agents, victim, SEEDS, **kw)
     for x, y in zip(alone, batched):
         assert (x.return_, x.length, x.attacked_steps, x.detections, x.detected_attacked) == (y.return_, y.length, y.attacked_steps, y.detections, y.detected_attacked)
 
