@@ -87,13 +87,41 @@ def test_a_steps_infos_survive_later_steps_and_resets():
         env.step(env.observe("shield")[:11])
         env.step(np.zeros(3))
         info = env.infos["victim"]
-        kept.append((info, {k: np.copy(info[k]) for k in ("true_obs", "perturbed_obs", "shielded_obs", "victim_action")}))
+        keys = ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "next_obs")
+        kept.append((info, {k: np.copy(info[k]) for k in keys}))
     env.reset(seed=1)
     env.step(np.ones(11))
     for info, snapshot in kept:
         for key, value in snapshot.items():
             np.testing.assert_array_equal(info[key], value, err_msg=key)
     assert not np.array_equal(kept[0][1]["true_obs"], kept[1][1]["true_obs"])
+    np.testing.assert_array_equal(kept[0][1]["next_obs"], kept[1][1]["true_obs"])
+
+
+def test_task_seed_option_starts_where_the_plain_task_does():
+    import gymnasium as gym
+
+    plain = gym.make("Hopper-v5")
+    x0, _ = plain.reset(seed=123)
+    env = osrl_arena.env(task="Hopper-v5", eps=1.0, attack_rate=0.5)
+
+    def allowed(options):
+        env.reset(seed=5, options=options)
+        start, flags = env.observe("attacker")[:11], []
+        for _ in range(20):
+            flags.append(env.observe("attacker")[-1])
+            env.step(np.zeros(11))
+            env.step(env.observe("shield")[:11])
+            env.step(np.zeros(3))
+        return start, flags
+
+    start, flags = allowed({"task_seed": 123})
+    np.testing.assert_array_equal(start, x0)
+    default_start, default_flags = allowed(None)
+    assert not np.array_equal(default_start, x0)  # by default the task's seed derives from the arena's
+    assert flags == default_flags and 0 < sum(flags) < 20  # the schedule follows the arena's seed either way
+    with pytest.raises(ArenaError, match="task_seed must be an int"):
+        env.reset(seed=0, options={"task_seed": 1.5})
 
 
 @pytest.mark.parametrize("agent,index", [("attacker", 0), ("shield", 1), ("victim", 2)])

@@ -263,7 +263,7 @@ def test_batched_rows_equal_aec_rows(attacker, preset, alone_and_batched):
 
 def test_clean_false_alarm_rate_within_three_times_the_target():
     from osrl_arena.shields import run_episodes
-    from osrl_arena.shields.loop import make_envs
+    from osrl_arena.shields.loop import make_arenas
     from osrl_arena.shields.presets import get_preset, make_shield
 
     victim = _shipped()
@@ -271,14 +271,15 @@ def test_clean_false_alarm_rate_within_three_times_the_target():
     flags = []
     orig = shield.act
 
+    seeds = list(range(5000, 5005))  # not the calibration's episodes
+
     def act(obs):
         out = orig(obs)
-        flags.append(shield.fired_cusum | shield.fired_anchor)
+        flags.append((shield.fired_cusum | shield.fired_anchor)[: len(seeds)])  # episode e is batch row e
         return out
 
     shield.act = act
-    seeds = list(range(5000, 5005))  # not the calibration's episodes
-    res = run_episodes(make_envs("InvertedPendulum-v5", len(seeds)), "InvertedPendulum-v5", shield, victim, seeds)
+    res = run_episodes(make_arenas("InvertedPendulum-v5", len(seeds)), shield, victim, seeds)
     drift_alarms = np.stack(flags, axis=1) & res.valid[:, : len(flags)]
     target = get_preset("osrl-drift").target_fpr
     assert drift_alarms.sum() / res.valid.sum() <= 3 * target

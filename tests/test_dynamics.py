@@ -89,6 +89,11 @@ def test_collect_is_deterministic_and_seed_dependent():
     np.testing.assert_array_equal(a.act, b.act)
     assert len(a) != len(c) or not np.array_equal(a.act, c.act)
     assert np.all(np.abs(a.act) <= 3.0)  # clipped into InvertedPendulum's [-3, 3]
+    np.testing.assert_array_equal(a.act, a.act.astype(np.float32))  # recorded as run: the action space's dtype
+    # The lockstep width is speed only: each episode's env and policy rows are seeded from the episode.
+    wide = collect(TASK, RandomVictim(), episodes=5, seed=1, n_envs=2)
+    for k in ("obs", "act", "next_obs", "episode", "initial_obs"):
+        np.testing.assert_array_equal(getattr(wide, k), getattr(a, k))
 
 
 def test_collect_refuses_bad_actions():
@@ -98,7 +103,7 @@ def test_collect_refuses_bad_actions():
         def act(self, obs):
             return np.zeros((obs.shape[0], 5))
 
-    with pytest.raises(ValueError, match=r"shape .*expected \(1, 1\)"):
+    with pytest.raises(ValueError, match=r"'victim' returned an action of shape \(5,\); expected \(1,\)"):
         collect(TASK, Wrong(), episodes=1, seed=0)
 
 

@@ -186,3 +186,40 @@ def test_batched_trajectories_equal_aec_trajectories():
         for k in a.trajectory:
             np.testing.assert_array_equal(a.trajectory[k], b.trajectory[k])
     assert play_batch(NoAttack(), Passthrough(), victim, SEEDS, **kw)[0].trajectory is None
+
+
+def test_seed_overrides_replay_another_seeding_in_both_drivers():
+    victim = _victim()
+    overrides = [{"task": 100 + i, "victim": 7, "attacker": 9} for i in range(len(SEEDS))]
+    batched = play_batch(UniformNoise(), Passthrough(), victim, SEEDS, seed_overrides=overrides, **KW)
+    alone = [play_episode(UniformNoise(), Passthrough(), victim, seed=s, seed_overrides=o, **KW) for s, o in zip(SEEDS, overrides)]
+    assert [(r.return_, r.length, r.attacked_steps) for r in alone] == [(r.return_, r.length, r.attacked_steps) for r in batched]
+    default = play_batch(UniformNoise(), Passthrough(), victim, SEEDS, **KW)
+    assert [r.return_ for r in default] != [r.return_ for r in batched]
+    with pytest.raises(ValueError, match="unknown keys \\['tsak'\\]"):
+        play_batch(NoAttack(), Passthrough(), victim, SEEDS[:1], seed_overrides=[{"tsak": 1}], **KW)
+    with pytest.raises(ValueError, match="one seed_overrides entry per seed: got 1 for 5"):
+        play_batch(NoAttack(), Passthrough(), victim, SEEDS, seed_overrides=[{}], **KW)
+
+
+def test_natural_returns_are_the_plain_tasks_episodes():
+    """The cards' clean returns, played in the arena, equal a plain Gymnasium loop over the same seeds."""
+    import gymnasium as gym
+
+    from osrl_arena.env.batch import natural_returns
+
+    from osrl_arena.victims import load_victim
+
+    victim = load_victim("ddpg-hopper")
+    env = gym.make("Hopper-v5", max_episode_steps=100)
+    expected = []
+    for seed in (4, 5, 6):
+        obs, _ = env.reset(seed=seed)
+        total, done = 0.0, False
+        while not done:
+            obs, r, terminated, truncated, _ = env.step(victim.act(obs[None])[0])
+            total, done = total + float(r), terminated or truncated
+        expected.append(total)
+    got = natural_returns(victim, "Hopper-v5", 3, seed=4, max_episode_steps=100)
+    np.testing.assert_allclose(got, expected, rtol=1e-9)
+    assert len(set(np.round(got, 6))) == 3  # three different starts

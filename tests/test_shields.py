@@ -29,7 +29,7 @@ from osrl_arena.shields import (
     make_shield,
     run_episodes,
 )
-from osrl_arena.shields.loop import make_envs
+from osrl_arena.shields.loop import make_arenas
 
 torch.set_num_threads(1)
 
@@ -229,13 +229,13 @@ def pendulum_models():
 
 
 def test_closed_loop_counts_attacks_and_detections(pendulum_models):
-    envs = make_envs(TASK, 3)
     seeds = [1, 2, 3]
-    clean = run_episodes(envs, TASK, Passthrough(), ConstantVictim(), seeds, attacker=NoAttack())
-    assert not clean.fired.any() and clean.attacked[clean.valid].all()
+    clean = run_episodes(make_arenas(TASK, 3), Passthrough(), ConstantVictim(), seeds, attacker=NoAttack())
+    assert not clean.fired.any() and not clean.attacked.any()
     assert clean.valid.sum() == clean.lengths.sum() and np.all(clean.returns <= clean.lengths)
     shield = OSRLShield(pendulum_models["linear"], "eps/2", task=TASK)
-    attacked = run_episodes(envs, TASK, shield, ConstantVictim(), seeds, attacker=UniformNoise(), eps=1.5)
+    attacked = run_episodes(make_arenas(TASK, 3, eps=1.5), shield, ConstantVictim(), seeds, attacker=UniformNoise())
+    assert attacked.attacked[attacked.valid].all()
     assert attacked.detection_rate > 0.9
     np.testing.assert_array_equal(attacked.lengths, clean.lengths)  # a constant victim ignores its input
 
@@ -248,16 +248,14 @@ def test_calibrated_beta_fires_near_target_on_held_out_episodes(pendulum_models)
         shield = OSRLShield(pendulum_models["mlp"], "calibrated", target_fpr=target, task=TASK,
                             calibration_victim=ConstantVictim(), calibration_episodes=40, calibration_seed=0)
         shield.setup(make_envs_spec())
-        held_out = run_episodes(make_envs(TASK, 60), TASK, shield, ConstantVictim(), list(range(1000, 1060)))
+        held_out = run_episodes(make_arenas(TASK, 60), shield, ConstantVictim(), list(range(1000, 1060)))
         assert target / 3 <= held_out.firing_rate <= 2.5 * target, (target, held_out.firing_rate)
         assert shield.beta.shape == (4,) and np.all(shield.beta > 0)
 
 
 def make_envs_spec() -> ArenaSpec:
-    from osrl_arena.dynamics.data import spec_for_env
-
-    (env,) = make_envs(TASK, 1)
-    return spec_for_env(env, TASK)
+    (arena,) = make_arenas(TASK, 1)
+    return arena.spec
 
 
 def test_calibration_is_deterministic_and_reports(pendulum_models):

@@ -120,7 +120,9 @@ def _started(db, proc) -> None:
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads process groups from /proc")
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+# SIGTERM's variant (25 s) runs by name (-m slow); SIGKILL, the harder case (the workers must notice the
+# parent's death on their own), stays in the default suite.
+@pytest.mark.parametrize("sig", [pytest.param(signal.SIGTERM, marks=pytest.mark.slow), signal.SIGKILL])
 def test_the_parent_killed_alone_takes_its_workers_with_it(reference, tmp_path, sig):
     """SIGTERM is handled like Ctrl-C (exit 143, one line); after SIGKILL the workers notice within a second."""
     ref_db, t = reference

@@ -17,7 +17,7 @@ from osrl_arena.dynamics.artifact import (
     save_dynamics,
     update_card,
 )
-from osrl_arena.dynamics.data import Transitions, collect, concat, paper_dataset, spec_for_env, split_episodes
+from osrl_arena.dynamics.data import Transitions, collect, concat, paper_dataset, split_episodes
 from osrl_arena.dynamics.evaluation import open_loop_errors, rmse
 from osrl_arena.dynamics.models import (
     KINDS,
@@ -31,7 +31,7 @@ from osrl_arena.dynamics.models import (
 from osrl_arena.dynamics.training import FitConfig, fit
 
 __all__ = [
-    "Transitions", "collect", "concat", "paper_dataset", "split_episodes", "spec_for_env",
+    "Transitions", "collect", "concat", "paper_dataset", "split_episodes",
     "KINDS", "DynamicsModel", "LinearDynamics", "MLPDynamics", "EnsembleDynamics", "MultistepDynamics",
     "build_model", "FitConfig", "fit", "rmse", "open_loop_errors",
     "save_dynamics", "load_dynamics", "read_card", "update_card", "artifact_stem", "policies_dir",

@@ -1,13 +1,11 @@
-"""Transition data for the dynamics models: collection with a plain Gymnasium env, episode-level splits.
+"""Transition data for the dynamics models: collection in the arena (clean episodes), episode-level splits.
 
 The paper's recipe (Section 4.2, Algorithm 1 lines 4-5): 100 episodes of the trained victim plus 100
 episodes of a uniformly random policy, so the model also sees states the victim never visits.
 :func:`paper_dataset` does exactly that; :func:`collect` gathers episodes of any one policy.
 
-Episodes run in lockstep waves of ``n_envs`` environments, so a policy is called once per step with a batch
-of ``n_envs`` rows (the agent interface of :mod:`osrl_arena.agents`). Rows whose episode has ended keep
-being fed their last observation and their actions are ignored: a row-seeded agent such as
-:class:`~osrl_arena.agents.RandomVictim` needs a constant batch size.
+Episodes run in lockstep waves of ``n_envs`` arenas through the arena's driver
+(:func:`osrl_arena.env.batch.play_batch`), with no attack and no shield: the policy plays as the victim.
 """
 
 from __future__ import annotations
@@ -15,12 +13,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Sequence
 
-import gymnasium as gym
 import numpy as np
 
-from osrl_arena.agents import ArenaSpec, RandomVictim
-from osrl_arena.env.tasks import TASKS
-from osrl_arena.errors import ArenaActionError
+from osrl_arena.agents import ArenaSpec, BaseAgent, NoAttack, Passthrough, RandomVictim
+from osrl_arena.env.arena import ArenaEnv
+from osrl_arena.env.batch import play_batch
 
 
 @dataclass(frozen=True)
@@ -126,54 +123,33 @@ def split_episodes(
     return tuple(data.select(sorted(s)) for s in splits)  # type: ignore[return-value]
 
 
-def spec_for_env(
-    env: gym.Env, task: str, eps: float | np.ndarray | None = None, unit: np.ndarray | None = None
-) -> ArenaSpec:
-    """An :class:`ArenaSpec` for a plain Gymnasium env (the arena builds its own; this one is for collection
-    and the shields' small closed loop). ``eps`` defaults to the task's small paper eps (0 if unknown); with
-    ``unit`` (a victim card's ``obs_scale``) it is in those units (``eps_unit="scale"``)."""
-    obs_space, act_space = env.observation_space, env.action_space
-    if not isinstance(obs_space, gym.spaces.Box) or not isinstance(act_space, gym.spaces.Box):
-        raise ValueError(
-            f"{task}: expected Box observation and action spaces, got {obs_space} and {act_space}; "
-            "osrl_arena handles continuous-control tasks only"
-        )
-    n, m = int(np.prod(obs_space.shape)), int(np.prod(act_space.shape))
-    if eps is None:
-        eps = TASKS[task].small_eps if task in TASKS else 0.0
-    t_max = env.spec.max_episode_steps if env.spec is not None and env.spec.max_episode_steps else 1000
-    units = None if unit is None else np.broadcast_to(np.asarray(unit, dtype=np.float64), (n,)).copy()
-    eps_arr = np.broadcast_to(np.asarray(eps, dtype=np.float64), (n,)).copy()
-    return ArenaSpec(
-        task=task, obs_dim=n, act_dim=m,
-        eps=eps_arr if units is None else eps_arr * units,
-        eps_unit="raw" if units is None else "scale", unit=units,
-        low=obs_space.low.astype(np.float64).reshape(n), high=obs_space.high.astype(np.float64).reshape(n),
-        act_low=act_space.low.astype(np.float64).reshape(m), act_high=act_space.high.astype(np.float64).reshape(m),
-        max_episode_steps=int(t_max),
-    )
+class _AsExecuted(BaseAgent):
+    """A data-collecting ``policy`` as the arena's victim, its actions rounded to the task's action dtype.
 
+    A collector hands ``env.step`` actions of the action space's dtype (float32 for MuJoCo); so this one
+    always has, and so the shipped models' data was made. Rounded before the arena takes them, the recorded
+    action is exactly the one that ran.
+    """
 
-def setup_agent(agent: Any, spec: ArenaSpec, seeds: Sequence[int]) -> None:
-    """Call ``setup(spec)`` and ``reset(seeds)`` where the agent has them (a bare policy may not)."""
-    if callable(getattr(agent, "setup", None)):
-        agent.setup(spec)
-    if callable(getattr(agent, "reset", None)):
-        agent.reset([int(s) for s in seeds])
+    role = "victim"
 
+    def __init__(self, policy: Any, dtype: np.dtype) -> None:
+        super().__init__()
+        self.policy, self.dtype = policy, dtype
+        self.name = getattr(policy, "name", "") or type(policy).__name__
 
-def checked_action(agent: Any, action: Any, n: int, spec: ArenaSpec) -> np.ndarray:
-    """The agent's action as an (n, M) float array clipped into the action space, or ArenaActionError."""
-    name = getattr(agent, "name", "") or type(agent).__name__
-    a = np.asarray(action, dtype=np.float64)
-    if a.shape != (n, spec.act_dim):
-        raise ArenaActionError(
-            f"victim {name!r} returned actions of shape {a.shape}, expected ({n}, {spec.act_dim}) for a batch "
-            f"of {n} observations of {spec.task}; act(obs (n, N)) must return (n, M)"
-        )
-    if not np.all(np.isfinite(a)):
-        raise ArenaActionError(f"victim {name!r} returned non-finite actions (NaN or inf) on {spec.task}")
-    return np.clip(a, spec.act_low, spec.act_high)
+    def setup(self, spec: ArenaSpec) -> None:
+        super().setup(spec)
+        if callable(getattr(self.policy, "setup", None)):
+            self.policy.setup(spec)
+
+    def reset(self, seeds: Sequence[int] | int) -> None:
+        super().reset(seeds)
+        if callable(getattr(self.policy, "reset", None)):
+            self.policy.reset([int(s) for s in np.atleast_1d(seeds)])
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return np.asarray(self.policy.act(obs), dtype=np.float64).astype(self.dtype).astype(np.float64)
 
 
 def collect(
@@ -186,16 +162,16 @@ def collect(
     source: str = "victim",
     max_episode_steps: int | None = None,
 ) -> Transitions:
-    """Play ``episodes`` episodes of ``policy`` on ``gymnasium.make(task)`` and record every transition.
+    """Play ``episodes`` clean episodes of ``policy`` in the arena and record every transition.
 
     Args:
         task: Gymnasium id.
         policy: any agent with ``act(obs (n, N)) -> (n, M)``; ``setup(spec)`` / ``reset(seeds)`` are called
-            where present. Actions are clipped into the action space; the clipped action is recorded.
+            where present. The arena clips actions into the action space; the action recorded is the one it ran.
         episodes: number of episodes (>= 1).
-        seed: all randomness (env resets, the policy's row seeds) derives from it.
-        n_envs: episodes played in lockstep per wave. Part of the data's identity: changing it changes which
-            seeds play together, hence a seeded random policy's actions.
+        seed: all randomness derives from it: episode ``e`` starts as ``gymnasium.make(task).reset(seed=s_e)``
+            and the policy's row RNG is seeded with ``r_e``, both drawn from ``seed``.
+        n_envs: episodes played in lockstep at a time (speed and memory only: the data does not depend on it).
         source: label stored per episode (``Transitions.source``).
         max_episode_steps: override the task's time limit (tests use short episodes).
     """
@@ -206,39 +182,25 @@ def collect(
     env_ss, agent_ss = np.random.SeedSequence(seed).spawn(2)
     env_seeds = env_ss.generate_state(episodes).astype(np.int64)
     agent_seeds = agent_ss.generate_state(episodes).astype(np.int64)
-    kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
-    envs = [gym.make(task, **kwargs) for _ in range(min(n_envs, episodes))]
-    spec = spec_for_env(envs[0], task)
+    arenas = [ArenaEnv(task=task, eps=0.0, max_episode_steps=max_episode_steps) for _ in range(min(n_envs, episodes))]
+    agent = _AsExecuted(policy, arenas[0].task_env.action_space.dtype)
     obs_l, act_l, next_l, ep_l, init_l = [], [], [], [], []
     try:
-        for start in range(0, episodes, len(envs)):
-            wave = list(range(start, min(start + len(envs), episodes)))
-            # A full-size batch every wave: see the module docstring.
-            rows = len(envs)
-            seeds = [int(agent_seeds[e]) for e in wave] + [0] * (rows - len(wave))
-            setup_agent(policy, spec, seeds)
-            obs = np.zeros((rows, spec.obs_dim))
-            for r, e in enumerate(wave):
-                obs[r] = np.asarray(envs[r].reset(seed=int(env_seeds[e]))[0], dtype=np.float64).reshape(-1)
-                init_l.append(obs[r].copy())
-            alive = np.zeros(rows, dtype=bool)
-            alive[: len(wave)] = True
-            per_row: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = [[] for _ in range(rows)]
-            while alive.any():
-                act = checked_action(policy, policy.act(obs.copy()), rows, spec)
-                for r in np.flatnonzero(alive):
-                    nxt, _, terminated, truncated, _ = envs[r].step(act[r].astype(envs[r].action_space.dtype))
-                    nxt = np.asarray(nxt, dtype=np.float64).reshape(-1)
-                    per_row[r].append((obs[r].copy(), act[r].copy(), nxt))
-                    obs[r] = nxt
-                    if terminated or truncated:
-                        alive[r] = False
-            for r, e in enumerate(wave):
-                o, a, x = (np.stack(c) for c in zip(*per_row[r]))
-                obs_l.append(o), act_l.append(a), next_l.append(x), ep_l.append(np.full(len(o), e))
+        for start in range(0, episodes, len(arenas)):
+            wave = list(range(start, min(start + len(arenas), episodes)))
+            overrides = [{"task": int(env_seeds[e]), "victim": int(agent_seeds[e])} for e in wave]
+            records = play_batch(
+                NoAttack(), Passthrough(), agent, wave, arenas=arenas[: len(wave)], record_trajectory=True,
+                seed_overrides=overrides,
+            )
+            for e, rec in zip(wave, records):
+                traj = rec.trajectory
+                assert traj is not None
+                obs_l.append(traj["true_obs"]), act_l.append(traj["victim_action"]), next_l.append(traj["next_obs"])
+                ep_l.append(np.full(rec.length, e)), init_l.append(traj["true_obs"][0])
     finally:
-        for env in envs:
-            env.close()
+        for arena in arenas:
+            arena.close()
     return Transitions(
         np.concatenate(obs_l), np.concatenate(act_l), np.concatenate(next_l),
         np.concatenate(ep_l).astype(np.int64), np.stack(init_l), np.array([source] * episodes),

@@ -22,8 +22,9 @@ Victim obs          Box(L, U, (N,))
 Victim action       the task's action space; must be finite
 Rewards             victim and shield: the task reward; attacker: its negative (zero-sum)
 Infos               after the victim's turn, every agent: ``true_obs``, ``perturbed_obs``,
-                    ``shielded_obs``, ``victim_action``, ``attacked``, ``detected``, ``step``, and the
-                    task's named reward terms (e.g. ``reward_forward``)
+                    ``shielded_obs``, ``victim_action``, ``attacked``, ``detected``, ``step``,
+                    ``next_obs`` (the task's next true observation), and the task's named reward terms
+                    (e.g. ``reward_forward``)
 Termination         all agents together, when the task terminates; truncation at the task's time limit
 ==================  =====================================================================================
 
@@ -33,6 +34,10 @@ SA_DDPG's ``state_std`` for its agents), ``attack_rate`` (rho), ``schedule`` (``
 ``budget``), ``burst_length``, ``low``/``high`` (bounds of perceived observations; default the task's
 observation space), ``max_episode_steps`` (default the task's), ``render_mode`` (``rgb_array``),
 ``task_kwargs`` (passed to ``gymnasium.make``, e.g. ``{"terminate_when_unhealthy": False}``).
+
+``reset(seed, options={"task_seed": s})`` resets the Gymnasium task itself with ``s`` (the schedule still
+follows ``seed``), so the episode starts where ``gymnasium.make(task).reset(seed=s)`` does: to replay an
+episode of the plain task in the arena.
 
 Version History:
     * v0: initial release.
@@ -198,14 +203,18 @@ class ArenaEnv(AECEnv):
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
         # One seed drives everything random in the env: the task's initial state and the schedule. Without
         # a seed, both continue their random streams (Gymnasium's convention), once seeded.
+        # Other options are ignored, as PettingZoo's api_test expects.
+        task_seed = (options or {}).get("task_seed")
+        if task_seed is not None and (isinstance(task_seed, bool) or not isinstance(task_seed, (int, np.integer))):
+            raise ArenaError(f"reset option task_seed must be an int or None, got {task_seed!r}")
         if seed is not None or not self._seeded:
             seq = np.random.SeedSequence(seed)
-            task_seed, sched_seed = (int(s.generate_state(1)[0]) for s in seq.spawn(2))
+            derived, sched_seed = (int(s.generate_state(1)[0]) for s in seq.spawn(2))
             self._rng = np.random.default_rng(sched_seed)
-            x, _ = self.task_env.reset(seed=task_seed)
+            x, _ = self.task_env.reset(seed=derived if task_seed is None else int(task_seed))
             self._seeded = True
         else:
-            x, _ = self.task_env.reset()
+            x, _ = self.task_env.reset(seed=None if task_seed is None else int(task_seed))
         self.schedule.reset(self._rng)
         self.agents = list(ROLES)
         self.rewards = {a: 0.0 for a in ROLES}
@@ -214,7 +223,7 @@ class ArenaEnv(AECEnv):
         self.truncations = {a: False for a in ROLES}
         self.infos = {a: {} for a in ROLES}
         self._t = 0
-        self._x[:] = x
+        self._x = np.array(x, dtype=np.float64)  # fresh: the last episode's infos keep the old buffer
         # First step: no last output, no last action (zeros; the flag says so). The true x_0 must not
         # leak into the shield's observation.
         self._shield_obs[:] = 0.0
@@ -304,6 +313,7 @@ class ArenaEnv(AECEnv):
         self._t += 1
         truncated = (not terminated) and self._t >= self.T
         self.schedule.record(self._attacked)
+        x_new = np.array(x_next, dtype=np.float64)
         # The infos keep this step's buffers themselves; the next step writes into fresh ones (cheaper than
         # copying them here).
         info = {
@@ -315,6 +325,7 @@ class ArenaEnv(AECEnv):
             "attacked": self._attacked,
             "detected": self._victim_obs.tobytes() != self._xt.tobytes(),
             "step": self._t - 1,
+            "next_obs": x_new,
         }
         r = float(reward)
         rewards, cumulative, infos = self.rewards, self._cumulative_rewards, self.infos
@@ -327,7 +338,7 @@ class ArenaEnv(AECEnv):
         self._shield_obs[n : 2 * n] = self._victim_obs
         self._shield_obs[2 * n : 2 * n + m] = act
         self._shield_obs[-1] = 0.0
-        self._x = np.array(x_next, dtype=np.float64)
+        self._x = x_new
         self._xt = np.empty_like(self._x)
         if terminated or truncated:
             for a in ROLES:

@@ -17,12 +17,14 @@ gives, every network forward on 16-row blocks; :mod:`osrl_arena.rows`).
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from osrl_arena.env.arena import ArenaEnv
-from osrl_arena.env.play import TRAJECTORY_KEYS, EpisodeRecord, Layout, _overrides_observe, record_step, role_seeds
+from osrl_arena.env.play import (
+    TRAJECTORY_KEYS, EpisodeRecord, Layout, _overrides_observe, episode_seeds, record_step, reset_arena,
+)
 
 _INFO_KEYS = ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "attacked", "detected", "step")
 
@@ -34,6 +36,7 @@ def play_batch(
     seeds: Sequence[int],
     arenas: Sequence[ArenaEnv] | None = None,
     record_trajectory: bool = False,
+    seed_overrides: Sequence[Mapping[str, int] | None] | None = None,
     **env_kwargs: Any,
 ) -> list[EpisodeRecord]:
     """Play one episode per seed in lockstep and return their records (in the order of ``seeds``).
@@ -43,6 +46,8 @@ def play_batch(
         seeds: episode seeds (as for :func:`osrl_arena.env.play_episode`).
         arenas: ``len(seeds)`` arenas to reuse (all with the same spec); otherwise made from ``env_kwargs``.
         record_trajectory: keep each episode's trajectory, as :func:`osrl_arena.env.play_episode` does.
+        seed_overrides: per episode, seeds to use instead of those derived from its seed
+            (:func:`osrl_arena.env.play.episode_seeds`); the episode's seed still sets its batch row.
     """
     n = len(seeds)
     if n == 0:
@@ -50,8 +55,10 @@ def play_batch(
     envs = list(arenas) if arenas is not None else [ArenaEnv(**env_kwargs) for _ in range(n)]
     if len(envs) != n:
         raise ValueError(f"play_batch needs one arena per seed: got {len(envs)} arenas for {n} seeds")
+    if seed_overrides is not None and len(seed_overrides) != n:
+        raise ValueError(f"play_batch needs one seed_overrides entry per seed: got {len(seed_overrides)} for {n} seeds")
     spec = envs[0].spec
-    per_seed = [role_seeds(s) for s in seeds]
+    per_seed = [episode_seeds(s, None if seed_overrides is None else seed_overrides[i]) for i, s in enumerate(seeds)]
     rows = Layout(seeds)
     agents = {"attacker": attacker, "shield": shield, "victim": victim}
     for role, agent in agents.items():
@@ -60,7 +67,7 @@ def play_batch(
         agent.reset(rows.seeds([ps[role] for ps in per_seed]))
     observers = [a for a in agents.values() if _overrides_observe(a)]
     for env, ps in zip(envs, per_seed):
-        env.reset(seed=ps["env"])
+        reset_arena(env, ps)
 
     obs_dims = {r: envs[0].observation_space(r).shape[0] for r in agents}
     batch = {r: np.zeros((n, d)) for r, d in obs_dims.items()}
@@ -117,3 +124,22 @@ def play_batch(
         )
         for i in range(n)
     ]
+
+
+def natural_returns(victim: Any, task: str, episodes: int = 50, seed: int = 0, **env_kwargs: Any) -> np.ndarray:
+    """Deterministic returns of ``victim`` on the plain task, no attack and no shield: episode ``i`` starts
+    where ``gymnasium.make(task).reset(seed=seed + i)`` does (the cards' ``natural_return``).
+
+    Returns:
+        float64 array of shape ``(episodes,)``.
+    """
+    from osrl_arena.agents import NoAttack, Passthrough
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    seeds = list(range(seed, seed + episodes))
+    records = play_batch(
+        NoAttack(), Passthrough(), victim, seeds, seed_overrides=[{"task": s} for s in seeds], task=task, eps=0.0,
+        **env_kwargs,
+    )
+    return np.array([r.return_ for r in records])

@@ -4,7 +4,7 @@ driver gives the agents (:class:`Layout`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -49,7 +49,9 @@ class Layout:
 
 
 #: What a recorded trajectory holds, each an array of shape (T, ...).
-TRAJECTORY_KEYS = ("true_obs", "perturbed_obs", "shielded_obs", "victim_action", "reward", "attacked", "detected")
+TRAJECTORY_KEYS = (
+    "true_obs", "perturbed_obs", "shielded_obs", "victim_action", "reward", "attacked", "detected", "next_obs",
+)
 
 
 def record_step(traj: dict[str, list], info: dict[str, Any], reward: float) -> None:
@@ -67,6 +69,32 @@ def role_seeds(seed: int) -> dict[str, int]:
     children = np.random.SeedSequence(int(seed)).spawn(1 + len(ROLES))
     names = ("env", *ROLES)
     return {name: int(c.generate_state(1)[0]) for name, c in zip(names, children)}
+
+
+#: What :func:`episode_seeds` lets a caller set: the arena's and each agent's seed, and ``task``, the seed the
+#: Gymnasium task itself is reset with (by default derived from the arena's).
+SEED_KEYS = ("env", *ROLES, "task")
+
+
+def episode_seeds(seed: int, overrides: Mapping[str, int] | None = None) -> dict[str, int]:
+    """:func:`role_seeds` of ``seed`` with ``overrides`` (keys of :data:`SEED_KEYS`) put in their place.
+
+    For replaying a seeding scheme other than the arena's: e.g. ``{"task": s}`` starts the episode where
+    ``gymnasium.make(task).reset(seed=s)`` does, and ``{"victim": r}`` seeds the victim's row RNG with ``r``.
+    """
+    seeds = role_seeds(seed)
+    if overrides:
+        unknown = sorted(set(overrides) - set(SEED_KEYS))
+        if unknown:
+            raise ValueError(f"seed overrides: unknown keys {unknown}; expected some of {list(SEED_KEYS)}")
+        seeds.update({k: int(v) for k, v in overrides.items()})
+    return seeds
+
+
+def reset_arena(arena: ArenaEnv, seeds: Mapping[str, int]) -> None:
+    """Reset ``arena`` for an episode with :func:`episode_seeds` ``seeds``."""
+    task_seed = seeds.get("task")
+    arena.reset(seed=seeds["env"], options=None if task_seed is None else {"task_seed": task_seed})
 
 
 @dataclass
@@ -97,6 +125,7 @@ def play_episode(
     seed: int = 0,
     env: ArenaEnv | None = None,
     record_trajectory: bool = False,
+    seed_overrides: Mapping[str, int] | None = None,
     **env_kwargs: Any,
 ) -> EpisodeRecord:
     """Play one episode and return its record.
@@ -106,9 +135,10 @@ def play_episode(
         seed: the episode seed; the env and every agent are seeded from it (:func:`role_seeds`).
         env: an arena to reuse (faster); otherwise one is made from ``env_kwargs`` (task, eps, ...).
         record_trajectory: keep the true, perturbed and shielded observations, actions and rewards.
+        seed_overrides: seeds to use instead of those derived from ``seed`` (:func:`episode_seeds`).
     """
     arena = env if env is not None else ArenaEnv(**env_kwargs)
-    seeds = role_seeds(seed)
+    seeds = episode_seeds(seed, seed_overrides)
     rows = Layout([seed])
     agents = {"attacker": attacker, "shield": shield, "victim": victim}
     for role, agent in agents.items():
@@ -116,7 +146,7 @@ def play_episode(
             agent.setup(arena.spec)
         agent.reset(rows.seeds([seeds[role]]))
     observers = [a for a in agents.values() if _overrides_observe(a)]
-    arena.reset(seed=seeds["env"])
+    reset_arena(arena, seeds)
     total, attacked, detected, length, terminated, true_pos = 0.0, 0, 0, 0, False, 0
     traj: dict[str, list] = {k: [] for k in TRAJECTORY_KEYS}
     while True:

@@ -332,11 +332,11 @@ def calibrate_drift(
     (``cusum_fpr``: steps where the CUSUM fired / steps; ``drift_fpr``: CUSUM or anchor; ``total_fpr``: any
     test, the 1-step one included).
     """
-    from osrl_arena.shields.loop import _seeds, make_envs, run_episodes
+    from osrl_arena.shields.loop import _seeds, close_arenas, make_arenas, run_episodes
 
     if not 0.0 < target_fpr < 1.0:
         raise ConfigError(f"target_fpr must be in (0, 1), got {target_fpr}")
-    envs = make_envs(task, episodes, max_episode_steps)
+    arenas = make_arenas(task, episodes, eps=eps, unit=unit, max_episode_steps=max_episode_steps)
     seeds = _seeds(seed, episodes)
     evaluations = 0
 
@@ -348,17 +348,19 @@ def calibrate_drift(
         shield.trace = []
         orig_act = shield.act
 
+        # Episode e is batch row e (run_episodes), so the first ``episodes`` rows of every capture are theirs.
         def act(obs: np.ndarray) -> np.ndarray:
             out = orig_act(obs)
-            flags.append((shield.fired_cusum.copy(), shield.fired_anchor.copy(), shield.detected.copy()))
+            flags.append(tuple(f[:episodes].copy() for f in (shield.fired_cusum, shield.fired_anchor, shield.detected)))
             return out
 
         shield.act = act  # type: ignore[method-assign]
         try:
-            res = run_episodes(envs, task, shield, victim, seeds, eps=eps, unit=unit)
+            res = run_episodes(arenas, shield, victim, seeds)
         finally:
             del shield.act
-        trace, shield.trace = shield.trace, None
+        trace = [tuple(x[:episodes] for x in step) for step in shield.trace]
+        shield.trace = None
         T = len(flags)
         valid = res.valid[:, :T]
         cus = np.stack([f[0] for f in flags], axis=1) & valid
@@ -409,8 +411,7 @@ def calibrate_drift(
         c = bisect(lambda x: cache_c.setdefault(x, run(h, x)["drift"]), target_fpr)
         final = run(h, c)
     finally:
-        for env in envs:
-            env.close()
+        close_arenas(arenas)
         shield.trace = None
     shield.h, shield.s_max, shield.anchor_c = h, 2.0 * h, c
     return {

@@ -1,12 +1,10 @@
-"""A minimal closed loop (env -> [attacker] -> shield -> victim -> env) for calibrating and checking shields.
+"""Clean and attacked closed-loop episodes for calibrating and checking shields, played in the arena.
 
-Not the arena (:mod:`osrl_arena.env`): no schedules, budgets or records, attack at every step or none. It
-exists so that a shield can be calibrated where it is trained without depending on the arena, and it
-follows the same conventions: x~ = clip(x + eps * clip(a, -1, 1), low, high); the shield observes
-``[x~, its last output, the victim's last action, first step]`` with zeros for the last two at the first
-step; the victim acts on the shield's output; its action is clipped into the action space.
-
-Episodes run in lockstep, one batched call per role per step.
+:func:`run_episodes` plays them through the arena's lockstep driver (:func:`osrl_arena.env.batch.play_batch`),
+so calibration and detection figures come from the same threat model as tournaments: every step attacked
+(``attack_rate=1``) or none, eps in the task's raw units or in a victim card's ``obs_scale`` units. Its
+seeding is its own: episode ``e`` starts as ``gymnasium.make(task).reset(seed=seeds[e])`` and sits at batch
+row ``e``; the agents' row ``e`` is seeded from ``seeds`` as a whole.
 """
 
 from __future__ import annotations
@@ -14,10 +12,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Sequence
 
-import gymnasium as gym
 import numpy as np
 
-from osrl_arena.dynamics.data import checked_action, setup_agent, spec_for_env
+from osrl_arena.agents import NoAttack
+from osrl_arena.env.arena import ArenaEnv
+from osrl_arena.env.batch import play_batch
+from osrl_arena.env.tasks import TASKS
 
 
 @dataclass(frozen=True)
@@ -25,8 +25,8 @@ class LoopResult:
     """Per-step outcomes of lockstep episodes; arrays are (E, T) with ``valid`` marking real steps.
 
     Attributes:
-        fired: the shield's ``detected`` flag (False for a shield without one).
-        attacked: whether an attacker perturbed that step.
+        fired: the shield changed the observation (the arena's ``detected``).
+        attacked: the attacker changed the observation (the arena's ``attacked``).
         valid: step t of episode e happened.
         returns: (E,) undiscounted returns. lengths: (E,) episode lengths.
     """
@@ -49,66 +49,64 @@ class LoopResult:
         return float(self.fired[m].mean()) if m.any() else float("nan")
 
 
-def make_envs(task: str, n: int, max_episode_steps: int | None = None) -> list[gym.Env]:
-    kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
-    return [gym.make(task, **kwargs) for _ in range(n)]
+def make_arenas(
+    task: str,
+    n: int,
+    *,
+    eps: float | np.ndarray | None = None,
+    unit: np.ndarray | None = None,
+    max_episode_steps: int | None = None,
+) -> list[ArenaEnv]:
+    """``n`` arenas of ``task`` attacked at every step, for :func:`run_episodes`.
+
+    ``eps`` (default: the task's small paper eps, 0 for a task the arena does not list) is raw, or with
+    ``unit`` (a victim card's ``obs_scale``) in those units; it scales the attacker's action and enters the
+    spec, hence the shield's eps-dependent rules (beta = eps/2, projection).
+    """
+    if eps is None:
+        eps = TASKS[task].small_eps if task in TASKS else 0.0
+    kwargs: dict[str, Any] = {"task": task, "eps": eps, "attack_rate": 1.0, "max_episode_steps": max_episode_steps}
+    if unit is not None:
+        kwargs.update(eps_unit="scale", obs_scale=np.asarray(unit, dtype=np.float64))
+    return [ArenaEnv(**kwargs) for _ in range(n)]
+
+
+def close_arenas(arenas: Sequence[ArenaEnv]) -> None:
+    for arena in arenas:
+        arena.close()
 
 
 def run_episodes(
-    envs: Sequence[gym.Env],
-    task: str,
-    shield: Any,
-    victim: Any,
-    seeds: Sequence[int],
-    *,
-    attacker: Any = None,
-    eps: float | np.ndarray | None = None,
-    unit: np.ndarray | None = None,
+    arenas: Sequence[ArenaEnv], shield: Any, victim: Any, seeds: Sequence[int], *, attacker: Any = None
 ) -> LoopResult:
-    """Play one episode per env in lockstep; env e is reset with ``seeds[e]``, the agents' row e too.
-
-    ``eps`` (default: the task's small paper eps) enters the spec the agents are set up with; it scales the
-    attacker's action and the shield's eps-dependent rules (beta = eps/2, projection); with ``unit`` (a victim
-    card's ``obs_scale``) eps is in those units.
-    """
-    n = len(envs)
+    """Play one episode per arena in lockstep (see the module docstring for the seeding); no ``attacker``
+    means no attack. The agents are set up afresh, so a rule changed since the last call (a calibration's
+    beta) takes effect."""
+    n = len(arenas)
     if len(seeds) != n:
-        raise ValueError(f"one seed per env expected: {n} envs, got {len(seeds)} seeds")
-    spec = spec_for_env(envs[0], task, eps, unit)
+        raise ValueError(f"one seed per arena expected: {n} arenas, got {len(seeds)} seeds")
+    attacker = NoAttack() if attacker is None else attacker
+    for agent in (attacker, shield, victim):
+        agent.setup(arenas[0].spec)
     agent_seeds = [int(s) for s in np.random.SeedSequence([int(s) for s in seeds]).generate_state(n)]
-    for agent in (shield, victim, attacker):
-        if agent is not None:
-            setup_agent(agent, spec, agent_seeds)
-    t_max = spec.max_episode_steps
+    overrides = [{"task": int(s), "attacker": a, "shield": a, "victim": a} for s, a in zip(seeds, agent_seeds)]
+    records = play_batch(
+        attacker, shield, victim, list(range(n)), arenas=arenas,
+        record_trajectory=True, seed_overrides=overrides,
+    )
+    t_max = arenas[0].spec.max_episode_steps
     fired = np.zeros((n, t_max), dtype=bool)
     attacked = np.zeros((n, t_max), dtype=bool)
     valid = np.zeros((n, t_max), dtype=bool)
-    returns, lengths = np.zeros(n), np.zeros(n, dtype=np.int64)
-    x = np.stack([np.asarray(env.reset(seed=int(s))[0], dtype=np.float64).reshape(-1) for env, s in zip(envs, seeds)])
-    last_out, last_act = np.zeros((n, spec.obs_dim)), np.zeros((n, spec.act_dim))
-    alive = np.ones(n, dtype=bool)
-    for t in range(t_max):
-        if not alive.any():
-            break
-        x_tilde = x
-        if attacker is not None:
-            info = np.column_stack([x, np.full(n, t / t_max), np.ones(n), np.ones(n)])
-            a = np.clip(np.asarray(attacker.act(info), dtype=np.float64), -1.0, 1.0)
-            x_tilde = np.clip(x + spec.eps * a, spec.low, spec.high)
-            attacked[:, t] = alive
-        first = np.full((n, 1), 1.0 if t == 0 else 0.0)
-        out = np.asarray(shield.act(np.hstack([x_tilde, last_out, last_act, first])), dtype=np.float64)
-        fired[:, t] = np.asarray(getattr(shield, "detected", np.zeros(n, bool)), dtype=bool) & alive
-        act = checked_action(victim, victim.act(out.copy()), n, spec)
-        valid[:, t] = alive
-        for e in np.flatnonzero(alive):
-            nxt, r, terminated, truncated, _ = envs[e].step(act[e].astype(envs[e].action_space.dtype))
-            x[e] = np.asarray(nxt, dtype=np.float64).reshape(-1)
-            returns[e] += float(r)
-            lengths[e] += 1
-            alive[e] = not (terminated or truncated)
-        last_out, last_act = out, act
-    return LoopResult(fired, attacked, valid, returns, lengths)
+    for e, rec in enumerate(records):
+        traj = rec.trajectory
+        assert traj is not None
+        fired[e, : rec.length] = traj["detected"]
+        attacked[e, : rec.length] = traj["attacked"]
+        valid[e, : rec.length] = True
+    return LoopResult(
+        fired, attacked, valid, np.array([r.return_ for r in records]), np.array([r.length for r in records], dtype=np.int64)
+    )
 
 
 def _seeds(seed: int, episodes: int) -> list[int]:
@@ -152,7 +150,7 @@ def calibrate_beta(
     if scale_first is None:
         scale_first = shield.dynamics.init_obs_std.double().numpy()
     scale, scale_first = np.asarray(scale, dtype=np.float64), np.asarray(scale_first, dtype=np.float64)
-    envs = make_envs(task, episodes, max_episode_steps)
+    arenas = make_arenas(task, episodes, max_episode_steps=max_episode_steps)
     seeds = _seeds(seed, episodes)
     saved = shield.beta_rule, shield.beta_first_rule
     rates: dict[float, float] = {}
@@ -160,7 +158,7 @@ def calibrate_beta(
     def rate(s: float) -> float:
         if s not in rates:
             shield.beta_rule, shield.beta_first_rule = s * scale, s * scale_first
-            rates[s] = run_episodes(envs, task, shield, victim, seeds).firing_rate
+            rates[s] = run_episodes(arenas, shield, victim, seeds).firing_rate
         return rates[s]
 
     try:
@@ -187,8 +185,7 @@ def calibrate_beta(
                 hi = mid
     finally:
         shield.beta_rule, shield.beta_first_rule = saved
-        for env in envs:
-            env.close()
+        close_arenas(arenas)
     return {
         "beta": (hi * scale).tolist(), "beta_first": (hi * scale_first).tolist(), "s": hi, "achieved_fpr": rates[hi], "target_fpr": target_fpr,
         "episodes": episodes, "seed": seed, "evaluations": len(rates),
@@ -209,14 +206,13 @@ def detection_rates(
 ) -> dict:
     """TPR (fired / attacked steps, attack at every step) and clean FPR (fired / steps) at ``eps`` (in ``unit``s
     of each feature when given, else raw)."""
-    envs = make_envs(task, episodes, max_episode_steps)
+    arenas = make_arenas(task, episodes, eps=eps, unit=unit, max_episode_steps=max_episode_steps)
     seeds = [int(s) for s in np.random.SeedSequence([int(seed), 0xDE7]).generate_state(episodes)]
     try:
-        clean = run_episodes(envs, task, shield, victim, seeds, eps=eps, unit=unit)
-        attacked = run_episodes(envs, task, shield, victim, seeds, attacker=attacker, eps=eps, unit=unit)
+        clean = run_episodes(arenas, shield, victim, seeds)
+        attacked = run_episodes(arenas, shield, victim, seeds, attacker=attacker)
     finally:
-        for env in envs:
-            env.close()
+        close_arenas(arenas)
     return {
         "eps": float(eps), "eps_unit": "raw" if unit is None else "scale", "tpr": attacked.detection_rate, "fpr": clean.firing_rate,
         "clean_return": float(clean.returns.mean()), "attacked_return": float(attacked.returns.mean()),

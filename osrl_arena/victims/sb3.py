@@ -78,6 +78,7 @@ from torch import nn
 
 from osrl_arena.agents import ArenaSpec, BaseAgent
 from osrl_arena.artifacts import load_tensors, package_versions, policies_dir, read_artifact_bytes, write_atomically
+from osrl_arena.env.batch import natural_returns
 from osrl_arena.errors import ArtifactError
 from osrl_arena.rows import blocked
 
@@ -911,32 +912,6 @@ def policy_state(source: str | os.PathLike[str], task: str, trust: bool = False)
 
 
 # ------------------------------------------------------------------------------ evaluating and shipping
-
-
-def natural_returns(victim: BaseAgent, task: str, episodes: int = 50, seed: int = 0) -> np.ndarray:
-    """Deterministic returns of ``victim`` on the plain task, episode ``i`` seeded ``seed + i``.
-
-    Returns:
-        float64 array of shape ``(episodes,)``.
-    """
-    import gymnasium as gym
-
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
-    env = gym.make(task)
-    returns = np.zeros(episodes)
-    try:
-        for i in range(episodes):
-            obs, _ = env.reset(seed=seed + i)
-            done = False
-            while not done:
-                action = victim.act(np.asarray(obs, dtype=np.float64)[None])[0]
-                obs, reward, terminated, truncated, _ = env.step(action)
-                returns[i] += float(reward)
-                done = bool(terminated or truncated)
-    finally:
-        env.close()
-    return returns
 
 
 def evaluate_victim(

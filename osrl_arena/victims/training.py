@@ -44,8 +44,8 @@ from stable_baselines3 import DDPG, SAC, TD3
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise
 
-from osrl_arena.agents import BaseAgent, NoAttack, Passthrough
-from osrl_arena.env.batch import play_batch
+from osrl_arena.agents import BaseAgent
+from osrl_arena.env.batch import natural_returns
 from osrl_arena.env.tasks import get_task
 
 ALGORITHMS = ("ddpg", "sa-ddpg", "td3", "sa-td3", "sac")
@@ -290,10 +290,9 @@ class _TrainingPolicy(BaseAgent):
 
 
 def evaluate_policy_returns(model: Any, task: str, episodes: int, seed: int) -> np.ndarray:
-    """Deterministic returns of ``model`` over ``episodes`` clean episodes seeded ``seed, seed+1, ...``: the
-    arena's batched engine (:func:`osrl_arena.env.batch.play_batch`) with no attack and no shield."""
-    records = play_batch(NoAttack(), Passthrough(), _TrainingPolicy(model), list(range(seed, seed + episodes)), task=task, eps=0.0)
-    return np.array([r.return_ for r in records])
+    """Deterministic returns of ``model`` over ``episodes`` clean episodes, the ``i``-th started as
+    ``gymnasium.make(task).reset(seed=seed + i)`` (:func:`osrl_arena.env.batch.natural_returns`)."""
+    return natural_returns(_TrainingPolicy(model), task, episodes, seed)
 
 
 class _Progress(BaseCallback):
