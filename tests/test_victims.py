@@ -460,6 +460,31 @@ def test_cli_evaluate_names_version_differences_and_matches_within_a_tolerance(
     assert card_matches(card, returns * (1 + 1e-9)) is True and card_matches(card, returns * (1 + 1e-4)) is False
 
 
+def test_cli_update_card_rewrites_only_the_natural_return(policies: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``evaluate-victim --update-card`` re-measures a stale card's natural return and changes nothing else;
+    with other package versions on the card it refuses (one line, exit 2) and leaves the card as it was."""
+    from osrl_arena.cli import main
+
+    card_path = policies / "ddpg-test.json"
+    original = card_path.read_text()
+    card = json.loads(original)
+    argv = ["evaluate-victim", "ddpg-test", "--episodes", "2"]
+    try:
+        card_path.write_text(json.dumps({**card, "natural_return": {**card["natural_return"], "mean": 123.0, "returns": [1.0, 2.0]}}))
+        assert main(argv) == 1
+        assert main([*argv, "--update-card"]) == 0
+        assert "natural_return 123.00 ->" in capsys.readouterr().out
+        assert json.loads(card_path.read_text()) == card  # measured at shipping by the same code, on this machine
+        card_path.write_text(json.dumps({**card, "versions": {**card["versions"], "mujoco": "0.0.1"}}))
+        before = card_path.read_bytes()
+        assert main([*argv, "--update-card"]) == 2
+        err = capsys.readouterr().err
+        assert "installed packages differ from the card's (mujoco 0.0.1 (card)" in err and len(err.strip().splitlines()) == 1
+        assert card_path.read_bytes() == before
+    finally:
+        card_path.write_text(original)
+
+
 def test_train_victim_script_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """scripts/train_victim.py (a wrapper of ``osrl-arena train-victim``) with a tiny budget, then shipped."""
     import runpy

@@ -210,11 +210,32 @@ def run_evaluate(args: argparse.Namespace) -> int:
     else:
         differ = []
         print("versions: the card records none")
+    card_path = Path(victim.path).with_suffix(".json")
+    if args.update_card:
+        # Refuse before the rollouts, so that nothing is measured for a card that cannot take it.
+        if differ:
+            raise ValueError(
+                f"--update-card: the installed packages differ from the card's ({'; '.join(differ)}); its other "
+                "figures were made with those: install them (constraints.txt) or re-ship the victim"
+            )
+        if not card_path.is_file() or victim.task != victim.card.get("task") or args.seed != 0:
+            raise ValueError(
+                f"--update-card needs a shipped victim's card ({card_path}) evaluated on its own task from seed 0"
+            )
     returns = natural_returns(victim, victim.task, args.episodes, args.seed)
     print(
         f"{victim.name} ({victim.algo}, {victim.task}): natural return {returns.mean():.2f} ± {returns.std():.2f} "
         f"over {args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1})"
     )
+    if args.update_card:
+        from osrl_arena.artifacts import write_atomically
+        from osrl_arena.victims.sb3 import natural_return_entry
+
+        old = victim.card.get("natural_return") or {}
+        card = {**json.loads(card_path.read_text()), "natural_return": natural_return_entry(returns, args.seed)}
+        write_atomically([(card_path, (json.dumps(card, indent=1, allow_nan=False) + "\n").encode())])
+        print(f"card: natural_return {old.get('mean', float('nan')):.2f} -> {returns.mean():.2f} written to {card_path}")
+        return 0
     match = (card_matches(victim.card, returns, args.seed, rel_tol=rel_tol)
              if victim.task == victim.card.get("task") else None)
     if match is None:
@@ -281,6 +302,8 @@ def register(subparsers: Any) -> None:
     ev.add_argument("--task", help="task to evaluate on (default: the card's)")
     ev.add_argument("--algo", help="for a zip without a card: its algorithm")
     ev.add_argument("--trust", action="store_true", help="accept a sha256 mismatch or a zip without a card")
+    ev.add_argument("--update-card", action="store_true",
+                    help="write the measured returns into the card's natural_return (needs the card's package versions)")
     ev.set_defaults(run=run_evaluate)
 
     imp = subparsers.add_parser(
