@@ -81,21 +81,21 @@ def test_no_test_fires_where_the_box_is_not_empty(preset, cusum):
 
 
 def test_alarm_rate_on_attacked_steps_is_near_zero_against_osrl_drift():
-    from osrl_arena import play_episode
     from osrl_arena.attacks.registry import make_opponents
     from osrl_arena.env import ArenaEnv
+    from osrl_arena.env.batch import play_batch
 
     victim = _shipped()
-    arena = ArenaEnv(task="InvertedPendulum-v5", eps=1.5, max_episode_steps=100)
-    victim.setup(arena.spec)
+    arenas = [ArenaEnv(task="InvertedPendulum-v5", eps=1.5, max_episode_steps=100) for _ in range(5)]
+    victim.setup(arenas[0].spec)
     rates = {}
     for name in ("shield-aware", "drift-aware"):
-        recs = []
-        for seed in range(5):
-            attacker, shield = make_opponents(name, "osrl-drift", victim, VICTIM, arena.spec)
-            recs.append(play_episode(attacker, shield, victim, seed=seed, env=arena))
+        # Five episodes in lockstep: the records of five played alone (test_batched_rows_equal_aec_rows).
+        attacker, shield = make_opponents(name, "osrl-drift", victim, VICTIM, arenas[0].spec)
+        recs = play_batch(attacker, shield, victim, list(range(5)), arenas=arenas)
         rates[name] = sum(r.detected_attacked for r in recs) / sum(r.attacked_steps for r in recs)
-    arena.close()
+    for arena in arenas:
+        arena.close()
     assert rates["drift-aware"] <= 0.05 and rates["shield-aware"] > 0.5, rates
 
 
