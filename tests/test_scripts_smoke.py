@@ -77,7 +77,7 @@ def test_help_exits_0(helps, path: str):
 
 
 def test_bench_tiny_run():
-    done = _run("benchmarks/bench.py", "--envs", "2", "--steps", "40", "--episode-steps", "10")
+    done = _run("benchmarks/bench.py", "--envs", "2", "--steps", "40", "--episode-steps", "10", "--repeats", "1")
     assert done.returncode == 0, done.stderr[-2000:]
     assert "batched engine (2 envs)" in done.stdout and "targets:" in done.stdout
 
