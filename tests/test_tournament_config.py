@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -98,6 +99,13 @@ def test_presets_parse():
     for preset in ("quick", "paper"):
         t = load(preset=preset, check_artifacts=False)
         assert t.cells
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "experiments").glob("*.toml")), ids=lambda p: p.name)
+def test_every_experiment_config_parses(path):
+    """The committed drivers of experiments/ name victims that exist, for the tasks they were made for."""
+    t = load(path)
+    assert t.cells and t.episodes > 0
 
 
 def test_eps_unit_is_a_coordinate_and_needs_the_victims_scale():
