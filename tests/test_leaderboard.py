@@ -13,6 +13,7 @@ import pytest
 from osrl_arena.errors import ArenaError
 from osrl_arena.leaderboard import (
     attacker_damage,
+    frontier,
     interval_estimates,
     leaderboard_text,
     load_episodes,
@@ -119,6 +120,24 @@ def test_worst_case_and_damage_by_hand():
     assert attacker_damage(A).loc["b", "damage"] == pytest.approx(0.5)
     assert attacker_damage(A).loc["b", "shields"] == 1
     assert worst_case(A).loc["t", "attackers"] == 1
+
+
+def test_frontier_by_hand():
+    # clean row "none"; s: clean 1.0, worst 0.2; t: 0.9, 0.5; u: 0.8, 0.5 (dominated by t); v: no clean cell
+    A = pd.DataFrame([[1.0, 0.9, 0.8, np.nan], [0.2, 0.5, 0.5, 0.4], [0.6, 0.7, 0.9, 0.3]],
+                     index=["none", "a", "b"], columns=["s", "t", "u", "v"])
+    A.columns.name = "shield"
+    f = frontier(A)
+    assert list(f.index) == ["s", "t", "u", "v"] and f.index.name == "shield"
+    assert f.loc["t", "clean"] == pytest.approx(0.9) and f.loc["t", "worst"] == pytest.approx(0.5)
+    assert f.loc["u", "attacker"] == "a" and f.loc["s", "attacker"] == "a"
+    assert f["frontier"].tolist() == [True, True, False, False]
+    A.loc["a", "u"] = 0.6  # now u trades clean for worst case: on the frontier too
+    assert frontier(A)["frontier"].tolist() == [True, True, True, False]
+    A.loc["a", "t"] = A.loc["a", "u"] = 0.2  # s equals t's worst case and beats its clean return
+    assert frontier(A)["frontier"].tolist() == [True, False, False, False]
+    with pytest.raises(ArenaError, match="no-attack row 'none'"):
+        frontier(A.drop(index="none"))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -270,7 +289,7 @@ def test_report_is_written_and_self_contained(episodes, tmp_path):
     md, page = write_report(episodes, tmp_path / "rep", reps=100)
     html, text = page.read_text(), md.read_text()
     srcs = re.findall(r'<img[^>]*\ssrc="([^"]*)"', html)
-    assert len(srcs) == 6 + 2  # a heatmap per (task, eps), a Figure 5 per task
+    assert len(srcs) == 6 * 2 + 2  # a heatmap and a frontier per (task, eps), a Figure 5 per task
     assert all(s.startswith("data:image/png;base64,") for s in srcs)
     rest = re.sub(r'src="data:[^"]*"', "", html)
     assert "http" not in rest and "<script" not in rest and "<link" not in rest and "url(" not in rest
@@ -278,6 +297,7 @@ def test_report_is_written_and_self_contained(episodes, tmp_path):
     assert "mixes attackers and shields on one scale" in html and "mixes attackers and shields on one scale" in text
     for link in re.findall(r"\]\((figures/[^)]+)\)", text):
         assert (md.parent / link).is_file()
+    assert len(list((md.parent / "figures").glob("frontier-*.png"))) == 6
 
 
 def _write_db(path, df, table="episodes"):

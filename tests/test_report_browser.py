@@ -65,7 +65,7 @@ def test_chromium_parses_tables_and_inline_images(report, tmp_path):
     dom.feed(_chromium(["--dump-dom", report.as_uri()], tmp_path / "profile").stdout)
     sections = N_TASKS * N_EPS
     assert dom.tags.get("table") == sections * 5 + 1  # 5 tables per (task, eps), then the ladder
-    assert dom.tags.get("img") == sections + N_TASKS  # heatmaps + Figure 5s
+    assert dom.tags.get("img") == 2 * sections + N_TASKS  # heatmaps and frontiers + Figure 5s
     assert all(src.startswith("data:image/png;base64,") for src in dom.img_src)
     assert dom.tags.get("script", 0) == 0 and dom.tags.get("link", 0) == 0
     assert len(dom.titles) == dom.tags["table"]  # every table has its title above it

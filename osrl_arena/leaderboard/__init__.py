@@ -8,6 +8,7 @@ writes Markdown + one self-contained HTML page (it imports matplotlib, so it is 
 from osrl_arena.leaderboard.io import load_episodes
 from osrl_arena.leaderboard.metrics import (
     attacker_damage,
+    frontier,
     interval_estimates,
     matrix,
     normalised_returns,
@@ -20,6 +21,7 @@ from osrl_arena.leaderboard.tables import build_leaderboard, leaderboard_text
 __all__ = [
     "attacker_damage",
     "build_leaderboard",
+    "frontier",
     "interval_estimates",
     "leaderboard_text",
     "load_episodes",

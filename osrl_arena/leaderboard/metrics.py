@@ -407,6 +407,40 @@ def attacker_damage(A: pd.DataFrame) -> pd.DataFrame:
     return out.set_index(out.columns[0])
 
 
+def frontier(A: pd.DataFrame) -> pd.DataFrame:
+    """Each shield's clean payoff against its worst case, and which shields no other one dominates.
+
+    The trade-off a defence makes: its clean return (the ``"none"`` row) against its worst case over the
+    attackers (:func:`worst_case`, the ``"none"`` row included: an attacker may always choose not to
+    attack). A shield is on the frontier when no other shield is at least as good on both and better on one.
+
+    Args:
+        A: (n_attackers, n_shields) DataFrame of shield payoffs with a ``"none"`` row; NaN cells are skipped.
+
+    Returns:
+        DataFrame (n_shields, 4) with columns ``clean`` (float), ``worst`` (float), ``attacker`` (str, the
+        worst case's) and ``frontier`` (bool; False where ``clean`` or ``worst`` is NaN), sorted by
+        ``clean``, highest first (ties by name).
+    """
+    if NO_ATTACKER not in A.index:
+        raise ArenaError(
+            f"frontier needs the no-attack row {NO_ATTACKER!r} (the clean payoffs); the matrix has rows "
+            f"{list(map(str, A.index))}: build it with include_no_attack=True"
+        )
+    w = worst_case(A)
+    out = pd.DataFrame({"clean": A.loc[NO_ATTACKER].reindex(w.index).astype(float), "worst": w["worst"],
+                        "attacker": w["attacker"]})
+    c, v = out["clean"].to_numpy(), out["worst"].to_numpy()
+    ok = np.isfinite(c) & np.isfinite(v)
+    dominated = ((c[None, :] >= c[:, None]) & (v[None, :] >= v[:, None])
+                 & ((c[None, :] > c[:, None]) | (v[None, :] > v[:, None])) & ok[None, :]).any(axis=1)
+    out["frontier"] = ok & ~dominated
+    out.index.name = A.columns.name or "shield"
+    out = out.reset_index().sort_values(["clean", out.index.name], ascending=[False, True], na_position="last",
+                                        kind="stable")
+    return out.set_index(out.columns[0])
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Ratings
 

@@ -7,6 +7,8 @@ tables and links the same plots, written as PNG files under ``figures/`` next to
 Plots (matplotlib, drawn on ``Figure`` objects with the Agg canvas, never through pyplot's global state):
 
 * a heatmap of the attacker x shield matrix for every (task, eps);
+* for every (task, eps), the frontier: each defence's clean return against its worst case over the
+  attackers, with both cells' bootstrap intervals;
 * per task, the OSRL paper's Figure 5: return (normalised, or raw) against attack rate, one panel per eps
   (columns) and attacker (rows), one line per defender (victim+shield, e.g. ``ddpg``, ``sa-ddpg``,
   ``ddpg+osrl``); attack rate 0 is the defender's no-attack episodes, as in the paper's 0% row.
@@ -33,6 +35,7 @@ from osrl_arena.leaderboard.io import check_report_folder
 from osrl_arena.leaderboard.tables import (
     LADDER_LABEL,
     Leaderboard,
+    Section,
     Table,
     build_leaderboard,
     ladder_table,
@@ -87,6 +90,43 @@ def heatmap_figure(A: pd.DataFrame, title: str) -> Figure:
                 ax.text(j, i, f"{a[i, j]:.2f}", ha="center", va="center", fontsize=9, color="black" if 0.25 < frac < 0.8 else "white")
     fig.colorbar(im, ax=ax, label="mean normalised return")
     ax.set_title(title, fontsize=10)
+    return fig
+
+
+def frontier_figure(s: Section) -> Figure:
+    """Clean payoff against worst-case payoff, one point per column of the section's matrix, with the
+    bootstrap intervals of both cells; the frontier (:func:`osrl_arena.leaderboard.metrics.frontier`) joined
+    by a line, dominated defences grey. Points below the diagonal lose that much to their worst attacker."""
+    f = M.frontier(s.matrix)
+    iv = s.intervals.set_index(["row", "col"])
+
+    def err(row: str, col: str, mid: float) -> tuple[float, float]:
+        if (row, col) not in iv.index or not np.isfinite(mid):
+            return 0.0, 0.0
+        r = iv.loc[(row, col)]
+        return max(0.0, mid - float(r["mean_lo"])), max(0.0, float(r["mean_hi"]) - mid)
+
+    fig = Figure(figsize=(7.2, 5.0), layout="constrained")
+    ax = fig.add_subplot()
+    finite = f[np.isfinite(f["clean"]) & np.isfinite(f["worst"])]
+    for name, r in finite.iterrows():
+        xe = np.array(err(M.NO_ATTACKER, name, r.clean)).reshape(2, 1)
+        ye = np.array(err(r.attacker, name, r.worst)).reshape(2, 1)
+        colour = "tab:blue" if r.frontier else "0.6"
+        ax.errorbar([r.clean], [r.worst], xerr=xe, yerr=ye, fmt="o", color=colour, ms=5, capsize=2)
+        ax.annotate(f"{name}\n({r.attacker})", (r.clean, r.worst), textcoords="offset points", xytext=(5, 4),
+                    fontsize=7, color="black" if r.frontier else "0.45")
+    front = finite[finite["frontier"]].sort_values("clean")
+    ax.plot(front["clean"], front["worst"], "-", color="tab:blue", lw=1, label="frontier")
+    if not finite.empty:
+        lo = float(min(finite["clean"].min(), finite["worst"].min()))
+        hi = float(max(finite["clean"].max(), finite["worst"].max()))
+        ax.plot([lo, hi], [lo, hi], ":", color="0.5", lw=1, label="worst case = clean")
+    unit = "mean normalised return" if s.value == "norm_return" else "mean return"
+    ax.set_xlabel(f"clean ({unit}, no attack)")
+    ax.set_ylabel(f"worst case over attackers ({unit})")
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title(f"Frontier: {section_title(s)}", fontsize=10)
     return fig
 
 
@@ -239,21 +279,27 @@ def write_report(
     board = build_leaderboard(df, task, rng=gen, reps=reps, conf=conf)
     (out / "figures").mkdir(parents=True, exist_ok=True)
 
-    heat: dict[int, _Plot] = {}
+    section_plots: dict[int, list[_Plot]] = {}
     for k, s in enumerate(board.sections):
-        name = f"heatmap-{_slug(s.task)}-eps{_slug(f'{s.eps:g}')}"
-        heat[k] = _Plot(name, f"Mean normalised return, {section_title(s)}", _png(heatmap_figure(s.matrix, section_title(s))))
+        slug = f"{_slug(s.task)}-eps{_slug(f'{s.eps:g}')}"
+        section_plots[k] = [
+            _Plot(f"heatmap-{slug}", f"Mean normalised return, {section_title(s)}", _png(heatmap_figure(s.matrix, section_title(s)))),
+        ]
+        if M.NO_ATTACKER in s.matrix.index:  # the frontier needs the clean returns
+            section_plots[k].append(
+                _Plot(f"frontier-{slug}", f"Clean vs worst-case return per defence, {section_title(s)}", _png(frontier_figure(s)))
+            )
     tasks = list(dict.fromkeys(s.task for s in board.sections))
     fig5 = {
         t: _Plot(f"figure5-{_slug(t)}", f"{t}: return vs attack rate per defender (OSRL paper, Figure 5)", _png(figure5(df, t, figure5_value, gen, reps, conf)))
         for t in tasks
     }
-    for p in [*heat.values(), *fig5.values()]:
+    for p in [*(p for plots in section_plots.values() for p in plots), *fig5.values()]:
         (out / "figures" / f"{p.name}.png").write_bytes(p.png)
 
     md_path, html_path = out / MD_NAME, out / HTML_NAME
-    md_path.write_text(_markdown(board, tasks, heat, fig5), encoding="utf-8")
-    html_path.write_text(_html(board, tasks, heat, fig5), encoding="utf-8")
+    md_path.write_text(_markdown(board, tasks, section_plots, fig5), encoding="utf-8")
+    html_path.write_text(_html(board, tasks, section_plots, fig5), encoding="utf-8")
     return md_path, html_path
 
 
@@ -266,7 +312,7 @@ def _intro(board: Leaderboard) -> list[str]:
     ]
 
 
-def _markdown(board: Leaderboard, tasks, heat, fig5) -> str:
+def _markdown(board: Leaderboard, tasks, section_plots, fig5) -> str:
     out = ["# osrl_arena leaderboard", ""]
     out += [*(f"> **Note:** {n}" for n in board.notes), ""] if board.notes else []
     out += [*_intro(board), ""]
@@ -276,7 +322,7 @@ def _markdown(board: Leaderboard, tasks, heat, fig5) -> str:
             if s.task != t:
                 continue
             out += [f"### {section_title(s)}", "", *(f"- {n}" for n in s.notes), ""]
-            out += [f"![{heat[k].caption}](figures/{heat[k].name}.png)", ""]
+            out += [line for p in section_plots[k] for line in (f"![{p.caption}](figures/{p.name}.png)", "")]
             for tab in section_tables(s, board.conf, board.reps, board.method):
                 out += _md_table(tab)
     out += [f"## Ladder ({LADDER_LABEL})", "", *_md_table(ladder_table(board.ladder))]
@@ -289,7 +335,7 @@ def _img(p: _Plot) -> str:
     return f'<figure><img alt="{cap}" src="data:image/png;base64,{data}"><figcaption>{cap}</figcaption></figure>'
 
 
-def _html(board: Leaderboard, tasks, heat, fig5) -> str:
+def _html(board: Leaderboard, tasks, section_plots, fig5) -> str:
     e = html.escape
     body = ["<h1>osrl_arena leaderboard</h1>"]
     body += [f'<p class="note warn"><strong>Note:</strong> {e(n)}</p>' for n in board.notes]
@@ -302,7 +348,7 @@ def _html(board: Leaderboard, tasks, heat, fig5) -> str:
                 continue
             body.append(f'<section class="eps"><h3>{e(section_title(s))}</h3>')
             body += [f'<p class="note">{e(n)}</p>' for n in s.notes]
-            body.append(_img(heat[k]))
+            body += [_img(p) for p in section_plots[k]]
             body += [_html_table(tab) for tab in section_tables(s, board.conf, board.reps, board.method)]
             body.append("</section>")
     body += [f'<h2 id="ladder">Ladder ({e(LADDER_LABEL)})</h2>', _html_table(ladder_table(board.ladder))]

@@ -206,12 +206,17 @@ def section_tables(s: Section, conf: float = 0.95, reps: int = 2000, method: str
         ),
     ]
     mix = s.game.shield_mix if s.game is not None else pd.Series(dtype=float)
+    front = M.frontier(s.matrix) if M.NO_ATTACKER in s.matrix.index else None
+    clean = front["clean"] if front is not None else pd.Series(dtype=float)
+    on_front = front["frontier"] if front is not None else pd.Series(dtype=bool)
     tables.append(
         Table(
-            f"{col_name.capitalize()}s ranked by worst case (lowest mean over attackers)",
-            ("rank", col_name, "worst", "worst attacker", "attackers", "eq. weight"),
+            f"{col_name.capitalize()}s ranked by worst case (lowest mean over attackers); frontier: no other "
+            f"{col_name} is as good both clean and in the worst case",
+            ("rank", col_name, "worst", "worst attacker", "attackers", "clean", "frontier", "eq. weight"),
             tuple(
-                (str(i), str(name), _num(r.worst), r.attacker, str(r.attackers), _num(mix.get(name, np.nan)))
+                (str(i), str(name), _num(r.worst), r.attacker, str(r.attackers), _num(clean.get(name, np.nan)),
+                 "yes" if on_front.get(name, False) else "", _num(mix.get(name, np.nan)))
                 for i, (name, r) in enumerate(s.worst.iterrows(), 1)
             ),
         )
