@@ -30,6 +30,16 @@ def package_versions(packages: Iterable[str] = RECORDED_PACKAGES) -> dict[str, s
     return out
 
 
+def version_differences(carded: Any) -> list[str]:
+    """How the installed Python and packages differ from a card's ``versions``, one
+    ``"NAME CARD (card) vs INSTALLED (installed)"`` each; empty when they agree or the card records none."""
+    if not isinstance(carded, dict) or not carded:
+        return []
+    installed = package_versions([k for k in carded if k != "python"])
+    return [f"{k} {carded[k]} (card) vs {installed.get(k)} (installed)" for k in carded
+            if str(carded[k]) != installed.get(k)]
+
+
 #: The largest artifact file read (whole, to hash it): shipped weights are a few MB.
 MAX_ARTIFACT_BYTES = 1 << 30
 

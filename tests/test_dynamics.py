@@ -284,6 +284,41 @@ def test_train_dynamics_script_smoke(tmp_path, capsys):
     assert "nobody-at-all" in capsys.readouterr().err
 
 
+def test_check_dynamics_reproduces_flags_and_updates_a_card(tmp_path, capsys):
+    import json
+
+    from osrl_arena.cli import main as cli_main
+    from osrl_arena.cli.dynamics import main
+
+    argv = ["--victim", f"constant-{TASK}", "--kind", "linear", "--episodes", "4", "--out", str(tmp_path),
+            "--calibration-episodes", "2", "--detection-episodes", "2", "--max-episode-steps", "20"]
+    assert main(argv) == 0
+    stem = tmp_path / f"dyn-constant-{TASK}-linear"
+    js = stem.with_suffix(".json")
+    card = json.loads(js.read_text())
+    assert {"mujoco", "gymnasium", "torch"} <= set(card["versions"])  # a card records every package
+    capsys.readouterr()
+    assert cli_main(["check-dynamics", str(stem)]) == 0  # the card's own settings reproduce its figures
+    out = capsys.readouterr().out
+    assert "as on the card" in out and "0 differ from the card" in out
+    card["detection"]["uniform"]["eps/2"][0]["tpr"] += 0.25
+    js.write_text(json.dumps(card))
+    assert cli_main(["check-dynamics", str(stem)]) == 1
+    assert "uniform eps/2 eps 0.3: tpr" in capsys.readouterr().out
+    assert cli_main(["check-dynamics", str(stem), "--update-card"]) == 0
+    assert cli_main(["check-dynamics", str(stem)]) == 0
+    load_dynamics(stem)  # the weights' hash still holds
+    card = json.loads(js.read_text())
+    card["versions"]["numpy"] = "0.0.1"
+    js.write_text(json.dumps(card))
+    before = js.read_bytes()
+    capsys.readouterr()
+    assert cli_main(["check-dynamics", str(stem), "--update-card"]) == 2  # refused before measuring
+    err = capsys.readouterr().err
+    assert "numpy 0.0.1 (card)" in err and len(err.strip().splitlines()) == 1
+    assert js.read_bytes() == before
+
+
 def test_cli_registers_train_dynamics():
     from osrl_arena.cli import build_parser
 

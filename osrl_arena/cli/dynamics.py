@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import shlex
 import sys
 import time
@@ -31,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from osrl_arena.artifacts import package_versions
 from osrl_arena.dynamics.artifact import artifact_stem, policies_dir, save_dynamics, update_card
 from osrl_arena.dynamics.data import Transitions, paper_dataset, split_episodes
 from osrl_arena.dynamics.evaluation import rmse
@@ -164,8 +164,6 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
     from osrl_arena.shields.osrl import OSRLShield
     from osrl_arena.shields.presets import calibration_key
 
-    import torch
-
     task = cfg.task
     if victim is None:
         victim, task = resolve_victim(cfg.victim, cfg.task)
@@ -195,7 +193,7 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
             "fit": {"config": cfg.fit_config().to_dict(), "log": fit_log, "seconds": round(time.time() - t1, 2)},
             "data": _data_summary(data, splits),
             "rmse_test": scores,
-            "versions": {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__},
+            "versions": package_versions(),
         }
         save_dynamics(model, stem, card)
         shield = OSRLShield(model, "eps/2", "linf", task=task)  # calibrate_beta sets the thresholds
@@ -213,6 +211,89 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
             f"({time.time() - t1:.1f}s)")
         written.append(stem.with_suffix(".json"))
     return written
+
+
+# Re-measuring a shipped card: check-dynamics.
+
+#: Tolerances of check-dynamics: another BLAS/CPU moves the last bits of a rate or a return.
+_RATE_TOL, _RETURN_REL_TOL = 1e-9, 1e-6
+
+
+def _detection_differences(card: dict, measured: dict) -> list[str]:
+    """Where ``measured`` (a detection table) differs from the card's, one line per (attacker, rule, eps)."""
+    out = []
+    old = card.get("detection") or {}
+    for attack in sorted(set(old) | set(measured)):
+        for rule in sorted(set(old.get(attack, {})) | set(measured.get(attack, {}))):
+            before = {row["eps"]: row for row in old.get(attack, {}).get(rule, [])}
+            now = {row["eps"]: row for row in measured.get(attack, {}).get(rule, [])}
+            for eps in sorted(set(before) | set(now)):
+                a, b = before.get(eps), now.get(eps)
+                if a is None or b is None:
+                    out.append(f"{attack} {rule} eps {eps:g}: {'not on the card' if a is None else 'not measured'}")
+                    continue
+                bad = [k for k in ("tpr", "fpr") if abs(a[k] - b[k]) > _RATE_TOL]
+                bad += [k for k in ("clean_return", "attacked_return")
+                        if abs(a[k] - b[k]) > _RETURN_REL_TOL * max(1.0, abs(a[k]))]
+                if bad:
+                    out.append(f"{attack} {rule} eps {eps:g}: " + ", ".join(f"{k} {a[k]:.4g} -> {b[k]:.4g}" for k in bad))
+    return out
+
+
+def check_dynamics_card(name: str, update: bool = False, log: Any = print) -> int:
+    """Re-measure a shipped dynamics card's calibrated beta and detection table with its own settings.
+
+    Returns 0 when both reproduce (within :data:`_RATE_TOL` on rates and :data:`_RETURN_REL_TOL` relative on
+    returns), or when ``update`` rewrote the detection table; 1 when something differs. The card's
+    calibration is never rewritten: the calibrated shield presets read it, so changing it changes what a
+    shield does. Re-run train-dynamics to make a new one.
+
+    Raises:
+        ConfigError: ``update`` with other installed package versions than the card's (its other figures were
+            made with those), checked before anything is measured.
+    """
+    from osrl_arena.cli.victims import print_version_check
+    from osrl_arena.dynamics.artifact import load_dynamics
+    from osrl_arena.shields.loop import calibrate_beta
+    from osrl_arena.shields.osrl import OSRLShield
+    from osrl_arena.shields.presets import calibration_key
+
+    path = Path(name) if Path(name).suffix or "/" in name else policies_dir() / name
+    model, card = load_dynamics(path)
+    differ = print_version_check(card.get("versions"))
+    if update and differ:
+        raise ConfigError(
+            f"--update-card: the installed packages differ from the card's ({'; '.join(differ)}); its other "
+            "figures were made with those: install them (constraints.txt) or re-run train-dynamics"
+        )
+    config = dict(card.get("config") or {})
+    config["hidden"] = tuple(config.get("hidden", (256, 256)))
+    cfg = TrainDynamicsConfig(**config)
+    victim, task = resolve_victim(cfg.victim, card.get("task"))
+    key = calibration_key("linf", "prediction", "mean", cfg.target_fpr)
+    carded = (card.get("calibration") or {}).get(key)
+    if carded is None:
+        raise ConfigError(f"{path}: the card has no calibration {key!r} to check; re-run train-dynamics")
+    t0 = time.time()
+    cal = calibrate_beta(OSRLShield(model, "eps/2", "linf", task=task), victim, task, cfg.target_fpr,
+                         episodes=cfg.calibration_episodes, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
+    cal_same = abs(cal["s"] - carded["s"]) <= _RETURN_REL_TOL * max(1.0, abs(carded["s"]))
+    log(f"calibration: s = {cal['s']:.10g} ({'as on the card' if cal_same else 'the card has ' + format(carded['s'], '.10g')}, "
+        f"{time.time() - t0:.1f}s)")
+    t0 = time.time()
+    detection = _detection(model, victim, task, cfg, carded)  # the card's thresholds, as the presets use them
+    diffs = _detection_differences(card, detection)
+    log(f"detection: {sum(len(r) for t in detection.values() for r in t.values())} entries measured "
+        f"({time.time() - t0:.1f}s), {len(diffs)} differ from the card" + (":" if diffs else ""))
+    for line in diffs:
+        log(f"  {line}")
+    if update and diffs:
+        update_card(path, detection=detection)
+        log(f"card: detection table written to {path.with_suffix('.json')}")
+    if not cal_same:
+        log("card: its calibration does not reproduce and is kept (the calibrated presets read it); "
+            "re-run train-dynamics to make a new one")
+    return 0 if cal_same and (update or not diffs) else 1
 
 
 # The subcommand.
@@ -250,11 +331,25 @@ def run(args: argparse.Namespace, command: str | None = None) -> int:
     return 0
 
 
+def run_check(args: argparse.Namespace) -> int:
+    return check_dynamics_card(args.name, update=args.update_card)
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("train-dynamics", help="fit the OSRL shield's dynamics models for a victim",
                                    description=_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)
     parser.set_defaults(run=run)
+    check = subparsers.add_parser(
+        "check-dynamics", help="re-measure a shipped dynamics card's calibration and detection table",
+        description="Re-measure a dynamics card's calibrated beta and its detection table (TPR / clean FPR and "
+                    "returns per attacker, beta rule and paper eps) with the card's own settings, and compare them "
+                    "with the card. Exit 0: they reproduce; 1: something differs. --update-card rewrites the "
+                    "detection table (never the calibration, which the calibrated presets read).")
+    check.add_argument("name", help="a dynamics artifact in policies/ (e.g. dyn-zhang2020-ddpg-invertedpendulum-mlp) or a path")
+    check.add_argument("--update-card", action="store_true",
+                       help="write the measured detection table into the card (needs the card's package versions)")
+    check.set_defaults(run=run_check)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -187,29 +187,31 @@ def run_ship(args: argparse.Namespace) -> int:
     return 0
 
 
+def print_version_check(carded: Any) -> list[str]:
+    """Print how the installed packages compare with a card's ``versions``; returns the differences."""
+    from osrl_arena.artifacts import version_differences
+
+    differ = version_differences(carded)
+    if differ:
+        print(f"versions: the installed packages DIFFER from the card's, so its figures may not reproduce: "
+              f"{'; '.join(differ)}")
+    elif isinstance(carded, dict) and carded:
+        print(f"versions: as on the card ({', '.join(f'{k} {v}' for k, v in carded.items())})")
+    else:
+        print("versions: the card records none")
+    return differ
+
+
 def run_evaluate(args: argparse.Namespace) -> int:
     """``evaluate-victim``: natural returns, compared with the card's (within a stated tolerance), and the
     installed package versions compared with the card's ``versions``."""
-    from osrl_arena.artifacts import package_versions
     from osrl_arena.victims.sb3 import card_matches, load_victim, natural_returns
 
     rel_tol = 1e-6  # another BLAS/CPU moves the last bits of a return; a different model moves far more
     victim = load_victim(args.name, task=args.task, trust=args.trust, algo=args.algo)
     if victim.task is None:
         raise ValueError(f"{victim.path} has no card naming its task; pass --task")
-    carded = victim.card.get("versions")
-    if isinstance(carded, dict) and carded:
-        installed = package_versions([k for k in carded if k != "python"])
-        differ = [f"{k} {carded[k]} (card) vs {installed.get(k)} (installed)" for k in carded
-                  if str(carded[k]) != installed.get(k)]
-        if differ:
-            print(f"versions: the installed packages DIFFER from the card's, so its figures may not reproduce: "
-                  f"{'; '.join(differ)}")
-        else:
-            print(f"versions: as on the card ({', '.join(f'{k} {v}' for k, v in carded.items())})")
-    else:
-        differ = []
-        print("versions: the card records none")
+    differ = print_version_check(victim.card.get("versions"))
     card_path = Path(victim.path).with_suffix(".json")
     if args.update_card:
         # Refuse before the rollouts, so that nothing is measured for a card that cannot take it.
