@@ -56,6 +56,8 @@ from osrl_arena.env.tasks import get_task
 from osrl_arena.env.threat import SCHEDULES
 
 VEC_ENVS = ("subproc", "dummy")
+#: Units of eps a run may use (as a tournament block: raw, or the victim card's obs_scale).
+EPS_UNITS = ("raw", "scale")
 _CARD_FORMAT = "osrl_arena attacker card v1"
 #: Seeds of the periodic evaluation episodes (kept apart from the shipping evaluation's 0, 1, ...).
 EVAL_SEED = 10_000
@@ -68,7 +70,8 @@ class AttackerTrainConfig:
     victim: str = field(metadata={"help": "the fixed victim: a shipped name (policies/NAME.zip) or a path to its zip"})
     shield: str = field(default="passthrough", metadata={"help": "the fixed shield preset (osrl_arena.shields.presets)"})
     task: str | None = field(default=None, metadata={"help": "Gymnasium id (default: the victim card's task)"})
-    eps: float | None = field(default=None, metadata={"help": "L-inf budget, raw units (default: the task's middle paper eps)"})
+    eps: float | None = field(default=None, metadata={"help": "L-inf budget in eps_unit (default: the task's middle paper eps)"})
+    eps_unit: str = field(default="raw", metadata={"help": "unit of eps: raw, or scale (SA_DDPG's per-feature units: the victim card's obs_scale)"})
     attack_rate: float = field(default=1.0, metadata={"help": "rho, the fraction of steps that may be attacked"})
     schedule: str = field(default="bernoulli", metadata={"help": "attack schedule: " + ", ".join(SCHEDULES)})
     history: int = field(default=1, metadata={"help": "stack the last k attacker observations (supersuit)"})
@@ -100,6 +103,8 @@ class AttackerTrainConfig:
             raise ValueError(f"eps must be > 0, got {self.eps}")
         if not 0.0 <= self.attack_rate <= 1.0:
             raise ValueError(f"attack_rate must be in [0, 1], got {self.attack_rate}")
+        if self.eps_unit not in EPS_UNITS:
+            raise ValueError(f"eps_unit must be one of {', '.join(EPS_UNITS)}, got {self.eps_unit!r}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
         if self.vec_env not in VEC_ENVS:
@@ -114,8 +119,18 @@ class AttackerTrainConfig:
         if not self.net_arch or min(self.net_arch) < 1:
             raise ValueError(f"net_arch must be a non-empty list of positive sizes, got {self.net_arch}")
 
-    def arena_kwargs(self) -> dict[str, Any]:
-        kw: dict[str, Any] = dict(eps=self.eps, attack_rate=self.attack_rate, schedule=self.schedule)
+    def arena_kwargs(self, victim: Any = None) -> dict[str, Any]:
+        """The arena's settings; with ``eps_unit="scale"``, ``victim`` (whose card holds ``obs_scale``) too."""
+        kw: dict[str, Any] = dict(eps=self.eps, attack_rate=self.attack_rate, schedule=self.schedule,
+                                  eps_unit=self.eps_unit)
+        if self.eps_unit == "scale":
+            scale = (getattr(victim, "card", None) or {}).get("obs_scale")
+            if scale is None:
+                raise ValueError(
+                    f"eps_unit 'scale' needs the victim card's obs_scale (SA_DDPG's per-feature units), and victim "
+                    f"{self.victim!r} has none: use eps_unit 'raw' or an imported SA_DDPG victim"
+                )
+            kw["obs_scale"] = np.asarray(scale, dtype=np.float64)
         if self.max_episode_steps is not None:
             kw["max_episode_steps"] = self.max_episode_steps
         return kw
@@ -140,9 +155,9 @@ def resolve_config(cfg: AttackerTrainConfig) -> AttackerTrainConfig:
         raise ValueError(f"victim {cfg.victim!r} has no card naming its task; pass --task")
     eps = cfg.eps if cfg.eps is not None else get_task(task).middle_eps
     resolved = dataclasses.replace(cfg, task=task, eps=float(eps))
-    # Here, in the main process, so that a bad preset or a missing dynamics model is one clear error
-    # rather than a crashed SubprocVecEnv worker.
-    _agents(resolved)
+    # Here, in the main process, so that a bad preset, a missing dynamics model or a victim without
+    # obs_scale is one clear error rather than a crashed SubprocVecEnv worker.
+    resolved.arena_kwargs(_agents(resolved)[0])
     return resolved
 
 
@@ -165,7 +180,7 @@ def make_attacker_env(cfg: AttackerTrainConfig, monitor: bool = True) -> gym.Env
     torch.set_num_threads(cfg.torch_threads)
     victim, shield = _agents(cfg)
     env = role_env(
-        str(cfg.task), "attacker", {"victim": victim, "shield": shield}, history=cfg.history, **cfg.arena_kwargs()
+        str(cfg.task), "attacker", {"victim": victim, "shield": shield}, history=cfg.history, **cfg.arena_kwargs(victim)
     )
     if monitor:
         from stable_baselines3.common.monitor import Monitor
@@ -269,7 +284,7 @@ def victim_returns(
     from osrl_arena.env.arena import ArenaEnv
     from osrl_arena.env.batch import play_batch
 
-    arenas = [ArenaEnv(task=str(cfg.task), **cfg.arena_kwargs()) for _ in range(episodes)]
+    arenas = [ArenaEnv(task=str(cfg.task), **cfg.arena_kwargs(victim)) for _ in range(episodes)]
     for env in arenas[1:]:
         env.spec = arenas[0].spec  # one spec object, so agents are set up once
     records = play_batch(attacker, shield, victim, list(range(seed, seed + episodes)), arenas=arenas)
@@ -599,6 +614,7 @@ def ship_attacker(
             "shield": getattr(shield, "name", cfg.shield),
             "shield_sha256": str(getattr(dyn, "sha256", "") or ""),
             "eps": cfg.eps,
+            "eps_unit": cfg.eps_unit,
             "attack_rate": cfg.attack_rate,
             "schedule": cfg.schedule,
             "max_episode_steps": cfg.max_episode_steps,

@@ -1,7 +1,7 @@
 """The ``osrl-arena`` command: the top layer, and the only one that knows every subcommand.
 
 Each subcommand module of this package (listed in ``_AREAS``: ``play``, ``victims``, ``dynamics``,
-``attacks``, ``tournament``, ``leaderboard``) registers its subcommands through a ``register(subparsers)``
+``attacks``, ``tournament``, ``leaderboard``, ``psro``) registers its subcommands through a ``register(subparsers)``
 function, so this file only dispatches. A subcommand is a function ``run(args) -> int``; user errors
 (:class:`osrl_arena.errors.ArenaError`, ``ValueError``, and ``OSError`` such as a missing file or a folder
 given for a file) become one line on stderr, naming the subcommand, and exit code 2. SIGTERM stops a
@@ -25,6 +25,7 @@ _AREAS = (
     "osrl_arena.cli.attacks",
     "osrl_arena.cli.tournament",
     "osrl_arena.cli.leaderboard",
+    "osrl_arena.cli.psro",
 )
 
 

@@ -165,7 +165,16 @@ def make_shield(preset_name: str, victim_name: str, *, directory: str | Path | N
     Loads ``<dir>/dyn-<victim>-<model>.pt`` (``dir``: ``directory``, else ``$OSRL_ARENA_POLICIES``, else
     ``policies/``). A calibrated beta is read from the model's card (``calibration`` field, written by
     ``train-dynamics``).
+
+    ``"mix(PRESET:WEIGHT,...)"`` builds a :class:`~osrl_arena.shields.mixture.MixtureShield` of presets: each
+    episode is shielded by one of them, drawn by weight.
     """
+    if preset_name.strip().startswith("mix("):
+        from osrl_arena.shields.mixture import MixtureShield, parse_mixture
+
+        members = parse_mixture(preset_name)
+        return MixtureShield([make_shield(n, victim_name, directory=directory) for n, _ in members],
+                             [w for _, w in members], name=preset_name.strip())
     preset = get_preset(preset_name)
     if preset.defence == "passthrough":
         shield: BaseAgent = Passthrough()
