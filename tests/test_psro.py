@@ -54,6 +54,16 @@ def test_bad_configs_are_explained(tmp_path, extra, message):
         load_config(_write(tmp_path, base.replace('"passthrough", ', '"mix(passthrough:1)", ')))
 
 
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "experiments" / "psro").glob("*.toml")),
+                         ids=lambda p: p.name)
+def test_every_psro_experiment_config_loads(path):
+    from osrl_arena.cli.psro import tournament_of
+
+    cfg = load_config(path)
+    assert cfg["iterations"] >= 1
+    assert len(tournament_of(cfg, cfg["attackers"]).cells) == len(cfg["shields"]) * len(cfg["attackers"])  # artifacts exist
+
+
 def test_loop_trains_ships_and_resumes(tmp_path, capsys):
     config, run = _write(tmp_path, CONFIG), tmp_path / "run"
     args = ["psro", str(config), "--run", str(run), "--workers", "1", "--no-progress"]

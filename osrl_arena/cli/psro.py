@@ -1,6 +1,6 @@
 """``osrl-arena psro``: grow an attacker population by best responses to the defence mixture (PSRO).
 
-    osrl-arena psro experiments/psro_invertedpendulum.toml --run runs/psro/ip
+    osrl-arena psro experiments/psro/invertedpendulum.toml --run runs/psro/ip
 
 Policy-Space Response Oracles (Lanctot et al. 2017) for the arena's zero-sum game, with the defences fixed
 and the attacker population growing. Each iteration ``k``:
@@ -102,7 +102,8 @@ def load_config(path: str | Path) -> dict[str, Any]:
     return cfg
 
 
-def _tournament(cfg: dict[str, Any], attackers: list[str]) -> Any:
+def tournament_of(cfg: dict[str, Any], attackers: list[str]) -> Any:
+    """The tournament of ``attackers`` x the config's shields (its artifacts checked)."""
     from osrl_arena.tournament.config import parse
 
     block: dict[str, Any] = {"victims": [cfg["victim"]], "shields": cfg["shields"], "attackers": attackers,
@@ -155,7 +156,7 @@ def run_psro(cfg: dict[str, Any], run: Path, workers: int | None = None, progres
     population = list(cfg["attackers"])
     games: list[dict[str, Any]] = []
     for k in range(cfg["iterations"] + 1):
-        t = _tournament(cfg, population)
+        t = tournament_of(cfg, population)
         summary = run_tournament(t, str(db), workers=workers, progress=progress)
         log(f"[psro {cfg['name']}] iteration {k}: {len(population)} attackers x {len(cfg['shields'])} shields, "
             f"{summary['cells_played']} cells played ({summary['cells_skipped']} already in {db})")
@@ -228,4 +229,4 @@ def register(sub: Any) -> None:
     p.set_defaults(run=_run)
 
 
-__all__ = ["load_config", "payoffs", "run_psro"]
+__all__ = ["load_config", "payoffs", "run_psro", "tournament_of"]
