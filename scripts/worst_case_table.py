@@ -5,10 +5,12 @@
     python scripts/worst_case_table.py --db docs/data/shield_plus_robust.csv.gz --out docs/shield_plus_robust.md
 
 Per task and eps: the mean return [95% bootstrap CI] of each defender against each attacker (``none`` is the
-clean return), its worst case (the attacker with the lowest mean, and that cell's CI), and the zero-sum game
-of attacker against defender on the mean returns (value and both equilibrium mixtures, by linear
-programming). Then, per task, whether the defender with the best worst case beats both undefended victims'
-worst cases with CIs separated. Every number comes from the rows; none is typed.
+clean return), its worst case (the attacker with the lowest mean, and that cell's CI), whether it is on the
+frontier of clean against worst-case return (:func:`osrl_arena.leaderboard.metrics.frontier`: no other
+defender is as good on both), and the zero-sum game of attacker against defender on the mean returns (value
+and both equilibrium mixtures, by linear programming). Then, per shielded defence (victim family + shield),
+the tasks on which its worst case beats every undefended victim's with CIs separated, and per task whether
+the defender with the best worst case does. Every number comes from the rows; none is typed.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import pandas as pd
 
 from osrl_arena.errors import ArenaError
 from osrl_arena.leaderboard.io import load_episodes
-from osrl_arena.leaderboard.metrics import solve_zero_sum
+from osrl_arena.leaderboard.metrics import frontier, solve_zero_sum
 from osrl_arena.leaderboard.paper_table import mean_ci
 
 TITLE = "# Worst case over attackers: each defender against the strongest attacks"
@@ -52,8 +54,14 @@ def defender_label(victim: str, shield: str) -> str:
     return victim if shield == "passthrough" else f"{victim} + {shield}"
 
 
-def task_section(df: pd.DataFrame) -> tuple[list[str], str]:
-    """Markdown lines for one (task, eps) and the one-line finding."""
+def family(victim: str) -> str:
+    """A victim's name without its task suffix (``zhang2020-sa-ddpg-convex-ant`` -> ``zhang2020-sa-ddpg-convex``)."""
+    return victim.rsplit("-", 1)[0]
+
+
+def task_section(df: pd.DataFrame) -> tuple[list[str], str, dict[str, bool]]:
+    """Markdown lines for one (task, eps), the one-line finding, and for each shielded defence (victim
+    family + shield) whether its worst case beats every undefended victim's, CIs separated."""
     task, eps, unit = df["task"].iloc[0], float(df["eps"].iloc[0]), df["eps_unit"].iloc[0]
     df = df.assign(defender=[defender_label(v, s) for v, s in zip(df["victim"], df["shield"])])
     defenders = list(dict.fromkeys(df["defender"]))
@@ -61,14 +69,18 @@ def task_section(df: pd.DataFrame) -> tuple[list[str], str]:
     cells = {(d, a): _cell(g["return"].to_numpy()) for (d, a), g in df.groupby(["defender", "attacker"])}
     n = int(df.groupby(["defender", "attacker"]).size().min())
     lines = [f"## {task}, eps = {eps:g} ({unit} units), {n} episodes a cell", "",
-             "| defender | " + " | ".join(attackers) + " | worst case | shield alarms: clean / worst case |",
-             "|---" * (len(attackers) + 3) + "|"]
+             "| defender | " + " | ".join(attackers) + " | worst case | frontier | shield alarms: clean / worst case |",
+             "|---" * (len(attackers) + 4) + "|"]
     worst: dict[str, tuple[str, tuple[float, float, float]]] = {}
+    full = pd.DataFrame({d: [cells[(d, a)][0] if (d, a) in cells else np.nan for a in attackers] for d in defenders},
+                        index=attackers)
+    on_front = frontier(full)["frontier"]
     for d in defenders:
         attacked = [(a, cells[(d, a)]) for a in attackers[1:] if (d, a) in cells]
         worst[d] = min(attacked, key=lambda item: item[1][0]) if attacked else ("none", cells[(d, "none")])
         row = [_text(cells[(d, a)]) if (d, a) in cells else "—" for a in attackers]
-        lines.append(f"| {d} | " + " | ".join(row) + f" | {_text(worst[d][1])} ({worst[d][0]}) | {_alarms(df, d, worst[d][0])} |")
+        lines.append(f"| {d} | " + " | ".join(row) + f" | {_text(worst[d][1])} ({worst[d][0]}) | "
+                     f"{'yes' if on_front[d] else ''} | {_alarms(df, d, worst[d][0])} |")
     payoff = pd.DataFrame({d: [cells[(d, a)][0] for a in attackers[1:]] for d in defenders}, index=attackers[1:])
     value, att_mix, def_mix = solve_zero_sum(payoff)
     mix = lambda s: ", ".join(f"{k} {v:.2f}" for k, v in s.items() if v > 0)  # noqa: E731
@@ -78,13 +90,34 @@ def task_section(df: pd.DataFrame) -> tuple[list[str], str]:
     changes = [f"{d.split(' + ')[1]} in front of {v} moves its worst case from {_text(worst[v][1])} to "
                f"{_text(worst[d][1])}" for d, v in shielded]
     best = max(defenders, key=lambda d: worst[d][1][0])
-    bare = [d for d in defenders if " + " not in d and d != best]
+    every_bare = [d for d in defenders if " + " not in d]
+    beats_all = {}
+    for d in defenders:
+        if " + " in d:  # the bare victims are the reference: none can beat itself
+            victim, shield = d.split(" + ")
+            beats_all[f"{family(victim)} + {shield}"] = all(worst[d][1][1] > worst[b][1][2] for b in every_bare)
+    bare = [d for d in every_bare if d != best]
     verdicts = [("beats" if worst[best][1][1] > worst[b][1][2] else "does not beat (CIs overlap)")
                 + f" the undefended {b}'s {_text(worst[b][1])}" for b in bare]
     finding = (f"{task} (eps {eps:g}): the best worst case is {best}'s, {_text(worst[best][1])} under "
                f"{worst[best][0]}; it " + ", and ".join(verdicts) + " (beats: 95% CIs separated)."
                + (" " + "; ".join(changes) + "." if changes else ""))
-    return lines, finding
+    return lines, finding, beats_all
+
+
+def goal_section(wins: dict[str, dict[str, bool]]) -> list[str]:
+    """Per shielded defence (victim family + shield): the tasks on which its worst case beats every undefended
+    victim's with CIs separated (issue 14's goal: at least 3 of the 5 tasks)."""
+    tasks = list(wins)
+    kinds = sorted({k for w in wins.values() for k in w})
+    lines = ["## The goal: one defence whose worst case beats every undefended victim's", "",
+             "Per defence (victim family + shield): on which tasks its worst case beats the worst case of every "
+             "undefended victim of the task (95% CIs separated).", "",
+             "| defence | " + " | ".join(tasks) + " | tasks |", "|---" * (len(tasks) + 2) + "|"]
+    for k in sorted(kinds, key=lambda k: (-sum(w.get(k, False) for w in wins.values()), k)):
+        marks = ["yes" if wins[t].get(k) else ("no" if k in wins[t] else "—") for t in tasks]
+        lines.append(f"| {k} | " + " | ".join(marks) + f" | {sum(m == 'yes' for m in marks)} of {sum(m != '—' for m in marks)} |")
+    return lines + [""]
 
 
 def _alarms(df: pd.DataFrame, defender: str, attacker: str) -> str:
@@ -106,11 +139,13 @@ def render(df: pd.DataFrame, sources: list[str]) -> str:
     out = [TITLE, "", f"Generated by `python scripts/worst_case_table.py {dbs} --out ...` from the rows of",
            f"tournament(s) {', '.join(sorted(df['tournament'].unique()))}. Each cell: mean return [95% bootstrap CI of",
            "the mean]; `none` is the clean return. Worst case: the attacker with the lowest mean.", ""]
-    findings = []
-    for _, g in df.groupby(["task", "eps"], sort=True):
-        lines, finding = task_section(g)
+    findings, wins = [], {}
+    for (task, eps), g in df.groupby(["task", "eps"], sort=True):
+        lines, finding, beats_all = task_section(g)
         out += lines
         findings.append(finding)
+        wins[f"{task} (eps {eps:g})"] = beats_all
+    out += goal_section(wins)
     out += ["## Findings (computed from the same rows)", ""] + [f"- {f}" for f in findings]
     return "\n".join(out) + "\n"
 
