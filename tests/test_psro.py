@@ -83,6 +83,14 @@ def test_loop_trains_ships_and_resumes(tmp_path, capsys):
     assert "0 cells played" in err and "already shipped" in err
     assert json.loads((run / "games.json").read_text()) == games
     assert (run / "attackers" / "psro-test-br0.zip").stat().st_mtime_ns == shipped
+    import runpy
+
+    table = runpy.run_path(str(Path(__file__).parents[1] / "scripts" / "psro_table.py"), run_name="not_main")
+    out = tmp_path / "psro.md"
+    assert table["main"](["--config", str(config), "--db", str(run / "results.db"), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| 0 | 2 | " in text and "psro-test-br0" in text and "| 1 | 3 | " in text  # both games, from the rows
+    assert f"{first['value']:.1f}" in text
     _write(tmp_path, CONFIG.replace("episodes = 2", "episodes = 3"))
     assert cli_main(args) == 2  # another config in the same run folder: refused in one line
     assert "another config (fields episodes differ)" in capsys.readouterr().err

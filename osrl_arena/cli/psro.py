@@ -120,17 +120,48 @@ def tournament_of(cfg: dict[str, Any], attackers: list[str]) -> Any:
     return parse({"name": cfg["name"], "episodes": cfg["episodes"], "seed": cfg["seed"], "block": [block]})
 
 
-def payoffs(db: Path, cfg: dict[str, Any], attackers: list[str]) -> Any:
-    """The (attackers x shields) DataFrame of mean victim returns of the run's tournament."""
-    from osrl_arena.leaderboard.io import load_episodes
-
-    df = load_episodes(db)
-    df = df[(df["tournament"] == cfg["name"]) & df["attacker"].isin(attackers) & df["shield"].isin(cfg["shields"])]
-    A = df.groupby(["attacker", "shield"])["return"].mean().unstack("shield")
+def payoffs(rows: Any, cfg: dict[str, Any], attackers: list[str]) -> Any:
+    """The (attackers x shields) DataFrame of mean victim returns of the run's tournament in ``rows``."""
+    rows = rows[(rows["tournament"] == cfg["name"]) & rows["attacker"].isin(attackers) & rows["shield"].isin(cfg["shields"])]
+    A = rows.groupby(["attacker", "shield"])["return"].mean().unstack("shield")
     return A.reindex(index=attackers, columns=cfg["shields"])
 
 
-def _br_name(cfg: dict[str, Any], k: int) -> str:
+def games_of(rows: Any, cfg: dict[str, Any], best_responses: list[str]) -> list[dict[str, Any]]:
+    """Every iteration's game, from the episode ``rows``: iteration ``k`` is the game of the initial attackers
+    and ``best_responses[:k]`` against the shields. Each record holds the population, the game value, both
+    equilibrium mixtures and the mean payoffs; where iteration ``k``'s best response has been played, also
+    ``best_response``, the ``defence`` it was trained against (the mixture of iteration ``k``), its mean return
+    against that mixture (``br_vs_mixture``) and ``gain`` = value - br_vs_mixture."""
+    from osrl_arena.leaderboard.metrics import solve_zero_sum
+    from osrl_arena.shields.mixture import mixture_spec
+
+    games: list[dict[str, Any]] = []
+    for k in range(len(best_responses) + 1):
+        population = list(cfg["attackers"]) + list(best_responses[:k])
+        A = payoffs(rows, cfg, population)
+        if A.isna().to_numpy().any():
+            break  # this population has not been played to the end yet
+        value, att_mix, shield_mix = solve_zero_sum(A)
+        if games:
+            prev = games[-1]
+            sigma = np.array([prev["shield_mix"][s] for s in cfg["shields"]])
+            vs = float(A.loc[prev["best_response"]].to_numpy() @ sigma)
+            prev.update(br_vs_mixture=vs, gain=prev["value"] - vs)
+        record: dict[str, Any] = {
+            "iteration": k, "attackers": population, "value": float(value),
+            "shield_mix": {s: float(w) for s, w in shield_mix.items()},
+            "attacker_mix": {a: float(w) for a, w in att_mix.items()},
+            "payoffs": {a: {s: float(A.loc[a, s]) for s in cfg["shields"]} for a in population},
+            "defence": mixture_spec(dict(shield_mix)),
+        }
+        if k < len(best_responses):
+            record["best_response"] = best_responses[k]
+        games.append(record)
+    return games
+
+
+def best_response_name(cfg: dict[str, Any], k: int) -> str:
     return f"{cfg['name']}-br{k}"
 
 
@@ -138,8 +169,7 @@ def run_psro(cfg: dict[str, Any], run: Path, workers: int | None = None, progres
              log: Any = print) -> list[dict[str, Any]]:
     """Run (or resume) the loop of ``cfg`` in folder ``run``; returns the records of ``RUN/games.json``."""
     from osrl_arena.attacks.training import AttackerTrainConfig, ship_attacker, train_attacker
-    from osrl_arena.leaderboard.metrics import solve_zero_sum
-    from osrl_arena.shields.mixture import mixture_spec
+    from osrl_arena.leaderboard.io import load_episodes
     from osrl_arena.tournament.runner import run_tournament
 
     run.mkdir(parents=True, exist_ok=True)
@@ -153,33 +183,23 @@ def run_psro(cfg: dict[str, Any], run: Path, workers: int | None = None, progres
                               "--run folder (only iterations may change between runs)")
     saved.write_text(json.dumps(cfg, indent=1) + "\n")
     db, shipped = run / "results.db", run / "attackers"
-    population = list(cfg["attackers"])
+    best_responses: list[str] = []
     games: list[dict[str, Any]] = []
     for k in range(cfg["iterations"] + 1):
-        t = tournament_of(cfg, population)
-        summary = run_tournament(t, str(db), workers=workers, progress=progress)
+        population = list(cfg["attackers"]) + best_responses
+        summary = run_tournament(tournament_of(cfg, population), str(db), workers=workers, progress=progress)
         log(f"[psro {cfg['name']}] iteration {k}: {len(population)} attackers x {len(cfg['shields'])} shields, "
             f"{summary['cells_played']} cells played ({summary['cells_skipped']} already in {db})")
-        A = payoffs(db, cfg, population)
-        value, att_mix, shield_mix = solve_zero_sum(A)
-        if games:  # the previous best response's return against the mixture it was trained for
-            prev = games[-1]
-            sigma = np.array([prev["shield_mix"][s] for s in cfg["shields"]])
-            vs = float(A.loc[prev["best_response"]].to_numpy() @ sigma)
-            prev.update(br_vs_mixture=vs, gain=prev["value"] - vs)
-        record = {"iteration": k, "attackers": list(population), "value": float(value),
-                  "shield_mix": {s: float(w) for s, w in shield_mix.items()},
-                  "attacker_mix": {a: float(w) for a, w in att_mix.items()},
-                  "payoffs": {a: {s: float(A.loc[a, s]) for s in cfg["shields"]} for a in population}}
-        games.append(record)
-        log(f"[psro {cfg['name']}] iteration {k}: game value {value:.2f}; shield mix "
-            + ", ".join(f"{s} {w:.2f}" for s, w in shield_mix.items() if w > 0))
+        games = games_of(load_episodes(db), cfg, best_responses)
         (run / "games.json").write_text(json.dumps(games, indent=1) + "\n")
+        game = games[-1]
+        log(f"[psro {cfg['name']}] iteration {k}: game value {game['value']:.2f}; shield mix "
+            + ", ".join(f"{s} {w:.2f}" for s, w in game["shield_mix"].items() if w > 0))
         if k == cfg["iterations"]:
             break
-        name = _br_name(cfg, k)
+        name = best_response_name(cfg, k)
         zip_path = shipped / f"{name}.zip"
-        defence = mixture_spec(dict(shield_mix))
+        defence = game["defence"]
         if (shipped / f"{name}.json").is_file() and zip_path.is_file():
             log(f"[psro {cfg['name']}] iteration {k}: best response {name} already shipped")
         else:
@@ -188,14 +208,11 @@ def run_psro(cfg: dict[str, Any], run: Path, workers: int | None = None, progres
                       "max_episode_steps": cfg["max_episode_steps"], "seed": cfg["seed"] + k}
             if "net_arch" in fields:
                 fields["net_arch"] = list(fields["net_arch"])
-            train_cfg = AttackerTrainConfig(**fields)
             log(f"[psro {cfg['name']}] iteration {k}: training best response {name} against {defence}")
-            train_attacker(train_cfg, run / f"br{k}")
+            train_attacker(AttackerTrainConfig(**fields), run / f"br{k}")
             ship_attacker(run / f"br{k}", name, episodes=cfg["ship_episodes"], policies=shipped, overwrite=True,
                           notes=f"PSRO iteration {k} of {cfg['name']}: a best response to {defence}")
-        record.update(best_response=f"learned:{zip_path}", defence=defence)
-        (run / "games.json").write_text(json.dumps(games, indent=1) + "\n")
-        population.append(f"learned:{zip_path}")
+        best_responses.append(f"learned:{zip_path}")
     return games
 
 
@@ -229,4 +246,4 @@ def register(sub: Any) -> None:
     p.set_defaults(run=_run)
 
 
-__all__ = ["load_config", "payoffs", "run_psro", "tournament_of"]
+__all__ = ["best_response_name", "games_of", "load_config", "payoffs", "run_psro", "tournament_of"]
