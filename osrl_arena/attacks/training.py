@@ -68,7 +68,7 @@ class AttackerTrainConfig:
     """What an attacker training run needs; saved next to the run as ``config.json``."""
 
     victim: str = field(metadata={"help": "the fixed victim: a shipped name (policies/NAME.zip) or a path to its zip"})
-    shield: str = field(default="passthrough", metadata={"help": "the fixed shield preset (osrl_arena.shields.presets)"})
+    shield: str = field(default="passthrough", metadata={"help": "the fixed shield preset (osrl_arena.shields.presets), or a mixed defence \"mix(PRESET:WEIGHT,...)\" (one member per episode)"})
     task: str | None = field(default=None, metadata={"help": "Gymnasium id (default: the victim card's task)"})
     eps: float | None = field(default=None, metadata={"help": "L-inf budget in eps_unit (default: the task's middle paper eps)"})
     eps_unit: str = field(default="raw", metadata={"help": "unit of eps: raw, or scale (SA_DDPG's per-feature units: the victim card's obs_scale)"})
