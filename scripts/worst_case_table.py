@@ -117,6 +117,19 @@ def goal_section(wins: dict[str, dict[str, bool]]) -> list[str]:
     for k in sorted(kinds, key=lambda k: (-sum(w.get(k, False) for w in wins.values()), k)):
         marks = ["yes" if wins[t].get(k) else ("no" if k in wins[t] else "—") for t in tasks]
         lines.append(f"| {k} | " + " | ".join(marks) + f" | {sum(m == 'yes' for m in marks)} of {sum(m != '—' for m in marks)} |")
+    # The same per shield, in front of whichever victim of the task does best with it.
+    shields = sorted({k.split(" + ")[1] for k in kinds})
+    lines += ["", "Per shield, in front of either victim (the task's better one with it):", "",
+              "| shield | " + " | ".join(tasks) + " | tasks |", "|---" * (len(tasks) + 2) + "|"]
+    rows = []
+    for sh in shields:
+        marks = []
+        for t in tasks:
+            mine = [ok for k, ok in wins[t].items() if k.split(" + ")[1] == sh]
+            marks.append("—" if not mine else ("yes" if any(mine) else "no"))
+        rows.append((sh, marks))
+    for sh, marks in sorted(rows, key=lambda r: (-sum(m == "yes" for m in r[1]), r[0])):
+        lines.append(f"| {sh} | " + " | ".join(marks) + f" | {sum(m == 'yes' for m in marks)} of {sum(m != '—' for m in marks)} |")
     return lines + [""]
 
 
