@@ -76,20 +76,20 @@ def victims_section(cards: list[dict]) -> list[str]:
 
 
 def attackers_section(cards: list[dict]) -> list[str]:
-    out = ["| attacker | victim | shield | eps | PPO steps | clean | uniform noise | learned |",
-           "|---|---|---|---:|---:|---:|---:|---:|"]
+    out = ["| attacker | victim | shield | eps | PPO steps | episodes | clean | uniform noise | learned |",
+           "|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for c in cards:
         if c.get("role") == "attacker" and "evaluation" in c:
             e = c["evaluation"]
             cells = [_pm(e[k]) if k in e else "—" for k in ("clean", "uniform", "learned")]
-            out.append(f"| `{c['name']}` | `{c['victim']}` | {c['shield']} | {c['eps']:g} | {c['timesteps']:,} | "
-                       + " | ".join(cells) + " |")
+            unit = "" if c.get("eps_unit", "raw") == "raw" else f" ({c['eps_unit']})"
+            out.append(f"| `{c['name']}` | `{c['victim']}` | {c['shield']} | {c['eps']:g}{unit} | {c['timesteps']:,} | "
+                       f"{e['episodes']} | " + " | ".join(cells) + " |")
     return out
 
 
 def render(rows_path: Path, folder: Path) -> str:
     cards = _cards(folder)
-    n_eval = {c["evaluation"]["episodes"] for c in cards if c.get("role") == "attacker" and "evaluation" in c}
     lines = [
         "# Results: the shipped artifacts",
         "",
@@ -119,9 +119,10 @@ def render(rows_path: Path, folder: Path) -> str:
         "",
         "## Learned attackers",
         "",
-        "PPO in the attacker role view, every step attackable; the victim's return over "
-        f"{', '.join(map(str, sorted(n_eval)))} seeded episodes,",
+        "PPO in the attacker role view, every step attackable, against the shield it was trained with (a",
+        "`mix(...)` is a mixed defence: one member per episode); the victim's return over the seeded episodes,",
         "mean ± std, with no attack, under uniform noise in the same eps-ball, and under the learned attacker.",
+        "`psro-*` are the best responses of a PSRO run ([psro.md](psro.md)).",
         "The small eps are chosen where noise barely hurts the victim, so that beating noise means something.",
         "",
         *attackers_section(cards),

@@ -82,6 +82,14 @@ def test_worst_case_table_regenerates_the_committed_doc(tmp_path: Path):
     assert "## Findings" in out.read_text()
 
 
+def test_psro_table_regenerates_the_committed_doc(tmp_path: Path):
+    out = tmp_path / "p.md"
+    argv = ["--config", str(REPO / "experiments" / "psro" / "invertedpendulum.toml"),
+            "--db", str(REPO / "docs" / "data" / "psro_invertedpendulum.csv.gz"), "--out", str(out)]
+    assert _run("psro_table.py", argv) == 0
+    assert out.read_text() == (REPO / "docs" / "psro.md").read_text()
+
+
 def test_results_page_regenerates_from_the_cards_and_rows(tmp_path: Path):
     out = tmp_path / "results.md"
     assert _run("results_tables.py", ["--out", str(out)]) == 0
