@@ -181,3 +181,31 @@ def test_every_shipped_attacker(card_path: Path) -> None:
     # victim, shield or seed moves it by far more.
     carded = ev["learned"]["returns"][0]
     assert math.isclose(rec.return_, carded, rel_tol=1e-6), (rec.return_, carded)
+
+
+PSRO = sorted(policies_dir().glob("psro-*.json"))
+
+
+@pytest.mark.parametrize("card_path", PSRO, ids=[p.stem for p in PSRO])
+def test_every_shipped_psro_best_response(card_path: Path) -> None:
+    """sha256 as carded, loads for its victim, replays its first card episode against its (mixed) defence in
+    the card's eps unit. A best response need not beat noise: PSRO ships what the oracle found."""
+    import hashlib
+
+    from osrl_arena.attacks.training import AttackerTrainConfig
+    from osrl_arena.env import ArenaEnv
+    from osrl_arena.env.play import play_episode
+    from osrl_arena.shields.presets import make_shield
+
+    card = json.loads(card_path.read_text())
+    zip_path = card_path.with_suffix(".zip")
+    assert hashlib.sha256(zip_path.read_bytes()).hexdigest() == card["sha256"]
+    victim = load_victim(card["victim"])
+    assert victim.sha256 == card["victim_sha256"]
+    cfg = AttackerTrainConfig(**card["hyperparameters"])
+    assert cfg.shield == card["shield"] and card["shield"].startswith("mix(") and card["eps_unit"] == cfg.eps_unit
+    arena = ArenaEnv(task=card["task"], **cfg.arena_kwargs(victim))
+    rec = play_episode(make_attacker(f"learned:{zip_path}", victim), make_shield(card["shield"], card["victim"]),
+                       victim, seed=0, env=arena)
+    assert math.isclose(rec.return_, card["evaluation"]["learned"]["returns"][0], rel_tol=1e-6)
+    assert rec.attacked_steps == rec.length and rec.detections > 0  # it perturbs, and its defence is in play
