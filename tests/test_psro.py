@@ -45,6 +45,7 @@ def _write(tmp_path: Path, text: str) -> Path:
     ("colour = 1\n", "colour: unknown field"),
     ("[train]\nvictim = 'x'\n", "train.victim: not a field the loop lets"),
     ("[train]\nlearning_rat = 0.1\n", "train.learning_rat: not a field"),
+    ("[train]\ntimesteps = 0\n", "timesteps must be >= 1"),
 ])
 def test_bad_configs_are_explained(tmp_path, extra, message):
     base = CONFIG.split("[train]")[0]

@@ -99,6 +99,12 @@ def load_config(path: str | Path) -> dict[str, Any]:
         if key not in known or key in _SET_BY_LOOP:
             allowed = sorted(known - set(_SET_BY_LOOP))
             raise ConfigError(f"{p}: train.{key}: not a field the loop lets [train] set; expected one of {', '.join(allowed)}")
+    if not cfg["eps"] > 0:
+        raise ConfigError(f"{p}: eps: expected a number > 0, got {cfg['eps']}")
+    try:  # the [train] values, checked now rather than after the first tournament
+        AttackerTrainConfig(victim=cfg["victim"], eps_unit=cfg["eps_unit"], **cfg["train"])
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{p}: [train] or eps_unit: {err}") from err
     return cfg
 
 
