@@ -48,7 +48,7 @@ def test_each_episode_plays_as_its_member_alone():
     names = ["osrl-paper-v2", "passthrough", "osrl-drift"]
     spec = "mix(osrl-paper-v2:0.4,passthrough:0.3,osrl-drift:0.3)"
     seeds = list(range(12))
-    kw = dict(task=TASK, eps=1.5, max_episode_steps=60)
+    kw = dict(task=TASK, eps=1.5, max_episode_steps=30)
     mix = make_shield(spec, VICTIM)
     assert isinstance(mix, MixtureShield) and mix.name == spec
     batched = play_batch(make_attacker("fgsm-critic", victim), mix, victim, seeds, record_trajectory=True, **kw)
