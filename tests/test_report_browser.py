@@ -73,6 +73,7 @@ def test_chromium_parses_tables_and_inline_images(report, tmp_path):
     assert sum("Zero-sum game" in c for c in dom.titles) == sections
 
 
+@pytest.mark.slow  # 15 s; the DOM test above checks the same page's inline images by default
 def test_chromium_screenshot_shows_the_plots(report, tmp_path):
     from matplotlib.image import imread
 

@@ -88,12 +88,14 @@ def test_bench_arena_tiny_run():
     assert "x raw" in done.stdout
 
 
+@pytest.mark.slow  # 12 s; its --help runs in the default suite
 def test_bench_victim_training_tiny_run():
     done = _run("benchmarks/bench_victim_training.py", "--steps", "3", "--warmup", "50")
     assert done.returncode == 0, done.stderr[-2000:]
     assert "SA-DDPG" in done.stdout
 
 
+@pytest.mark.slow  # 11 s; its --help runs in the default suite
 def test_bench_attacker_training_tiny_run():
     args = ["--tasks", "InvertedPendulum-v5", "--steps", "64", "--repeats", "1", "--n-envs", "1", "--vec-env", "dummy"]
     done = _run("benchmarks/bench_attacker_training.py", *args)

@@ -144,6 +144,7 @@ def test_the_parent_killed_alone_takes_its_workers_with_it(reference, tmp_path, 
     pd.testing.assert_frame_equal(_rows(db), _rows(ref_db))
 
 
+@pytest.mark.slow  # 16 s (a local Ray instance); the process pool's rows are checked in the default suite
 def test_ray_backend_gives_the_same_rows(reference, tmp_path):
     pytest.importorskip("ray")
     ref_db, t = reference
