@@ -114,7 +114,7 @@ def test_history_stack_matches_the_role_view(tmp_path: Path) -> None:
     attacker.reset([0])
     obs, _ = env.reset(seed=3)
     for _ in range(5):
-        assert np.array_equal(attacker._stacked(obs[None, -7:]), obs[None])
+        assert np.array_equal(attacker._frames.push(obs[None, -7:]), obs[None])
         obs, _, terminated, truncated, _ = env.step(np.zeros(4))
         if terminated or truncated:
             break

@@ -266,15 +266,7 @@ class Objective:
             xt.requires_grad_(True)
         with torch.enable_grad() if grad else torch.no_grad():
             act = blocked(self.actor, xt, row_ids=row_ids)
-            if self.kind == "critic":
-                j = -blocked(self.critic, ref, act, row_ids=row_ids).reshape(-1)
-            elif self.kind == "action":
-                j = (((act - ref) / self._scale) ** 2).sum(dim=-1)
-            else:
-                n = xt.shape[1]
-                q = blocked(self.critic, ref[:, :n], act, row_ids=row_ids).reshape(-1)
-                mad = (((act - ref[:, n:]) / self._scale) ** 2).mean(dim=-1)
-                j = -(1.0 - self.ratio) * q + self.ratio * mad
+            j = self.value(act, ref, row_ids)
             # autograd.grad, not backward(): leaves the victim's parameter .grad untouched. Rows are
             # independent, so the gradient of the sum is every row's own gradient.
             g = torch.autograd.grad(j.sum(), xt)[0] if grad else None
@@ -284,6 +276,17 @@ class Objective:
             return values, None
         g_np = g.double().cpu().numpy() * self.eps
         return values, np.where(np.isnan(g_np), 0.0, g_np)
+
+    def value(self, act: torch.Tensor, ref: torch.Tensor, row_ids: np.ndarray | None) -> torch.Tensor:
+        """``J`` (R,) from the victim's actions ``act`` (R, M) at the perturbed states and :meth:`reference`."""
+        if self.kind == "critic":
+            return -blocked(self.critic, ref, act, row_ids=row_ids).reshape(-1)
+        if self.kind == "action":
+            return (((act - ref) / self._scale) ** 2).sum(dim=-1)
+        n = ref.shape[1] - act.shape[1]
+        q = blocked(self.critic, ref[:, :n], act, row_ids=row_ids).reshape(-1)
+        mad = (((act - ref[:, n:]) / self._scale) ** 2).mean(dim=-1)
+        return -(1.0 - self.ratio) * q + self.ratio * mad
 
 
 # --------------------------------------------------------------------------------------------- ascent
@@ -320,17 +323,19 @@ def projected_ascent(
     fgsm_origin: str,
     zero_ok: np.ndarray | None = None,
     row_ids: np.ndarray | None = None,
+    ref: torch.Tensor | None = None,
 ) -> AscentResult:
     """Projected signed-gradient ascent of ``objective`` from ``a0``, keeping the best point evaluated.
 
     The FGSM point ``project(origin + sign(dJ/da(origin)))`` (origin 0 or ``a0``, per ``fgsm_origin``) is
     evaluated too, so the result's objective is never below FGSM's from the same origin. With origin 0 the
     point 0 is a candidate on rows where ``zero_ok``. Each step is one batched forward/backward over the
-    rows (plus, once, the FGSM point in the same batch); ``row_ids`` as for :meth:`Objective.evaluate`.
+    rows (plus, once, the FGSM point in the same batch); ``row_ids`` as for :meth:`Objective.evaluate`;
+    ``ref``: the objective's per-row constant, if not ``objective.reference(x, row_ids)``.
     """
     r = x.shape[0]
     ids = np.arange(r) if row_ids is None else np.asarray(row_ids)
-    ref = objective.reference(x, ids)
+    ref = objective.reference(x, ids) if ref is None else ref
     a = project(a0)
     best_a, best_j = a.copy(), np.full(r, -np.inf)
     j_zero = None
@@ -369,6 +374,8 @@ class GradientAttack(BaseAgent):
     """
 
     role = "attacker"
+    #: The :class:`Objective` (sub)class the attack maximises.
+    objective_class: type[Objective] = Objective
 
     def __init__(self, victim: Any, objective: str) -> None:
         super().__init__()
@@ -379,7 +386,7 @@ class GradientAttack(BaseAgent):
 
     def setup(self, spec: ArenaSpec) -> None:
         super().setup(spec)
-        self._obj = Objective(self.victim, self.objective, spec, **self.objective_options())
+        self._obj = self.objective_class(self.victim, self.objective, spec, **self.objective_options())
 
     def objective_options(self) -> dict[str, Any]:
         """Keyword arguments of this attack's :class:`Objective` (another critic, action scale, ratio)."""
@@ -401,6 +408,10 @@ class GradientAttack(BaseAgent):
         raise NotImplementedError  # pragma: no cover - abstract
 
     def act(self, obs: np.ndarray) -> np.ndarray:
+        return self._attack(obs, self.attack_rows)
+
+    def _attack(self, obs: np.ndarray, core: Callable[..., AscentResult]) -> np.ndarray:
+        """``core(x, lo, hi, u, row_ids=...)`` on the rows that may be attacked; the rest stay 0."""
         spec = self._spec()
         x, allowed = split_attacker_obs(obs, spec, type(self).__name__)
         u = self.draw(x.shape[0])
@@ -409,7 +420,7 @@ class GradientAttack(BaseAgent):
         if rows.any():
             xr = x[rows]
             lo, hi = ball_box(xr, spec)
-            a[rows] = self.attack_rows(xr, lo, hi, u[rows], row_ids=np.flatnonzero(rows)).a
+            a[rows] = core(xr, lo, hi, u[rows], row_ids=np.flatnonzero(rows)).a
         return finalize(a, x, spec)
 
 

@@ -19,80 +19,129 @@ A card's ``history: k`` (default 1) says the policy was trained on the last k at
 stacked oldest first as supersuit's ``frame_stack_v1`` does in :func:`osrl_arena.env.role.role_env`
 (zeros before the episode's first step). The attacker keeps that stack per row itself, between
 :meth:`reset` calls; it assumes one :meth:`act` call per step, as the arena and the tournament make.
+
+A card's ``method`` says what the policy outputs: ``rl`` (the default) the perturbation itself, ``paad`` a
+direction in the victim's action space that PA-AD's gradient actor turns into the perturbation
+(:mod:`osrl_arena.attacks.paad`). :func:`load_learned` reads it and makes the right attacker, so
+``make_attacker("learned:PATH", victim)`` plays either kind.
 """
 
 from __future__ import annotations
 
 import os
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from osrl_arena.agents import ArenaSpec, BaseAgent
 from osrl_arena.attacks.common import ball_box, finalize, split_attacker_obs
-from osrl_arena.errors import ArtifactError
+from osrl_arena.errors import ArtifactError, ConfigError
 
 
-class LearnedAttacker(BaseAgent):
-    """``LearnedAttacker(path, trust=False, algo=None)``: a trained attacker policy, loaded safely."""
+#: What a learned attacker's policy outputs (the card's ``method``): the perturbation, or PA-AD's direction.
+METHODS = ("rl", "paad")
 
-    role = "attacker"
 
-    def __init__(self, path: str | os.PathLike[str], trust: bool = False, algo: str | None = None) -> None:
-        super().__init__()
-        from osrl_arena.victims.sb3 import load_victim
+def load_policy(path: str | os.PathLike[str], trust: bool = False, algo: str | None = None) -> tuple[Any, int, str]:
+    """``(policy, history, method)`` of a learned attacker's zip (and card), loaded without unpickling."""
+    from osrl_arena.victims.sb3 import load_victim
 
-        self.policy = load_victim(path, task=None, trust=trust, algo=algo)
-        self.path = self.policy.path
-        self.name = f"learned:{self.policy.name}"
-        history = self.policy.card.get("history", 1)
-        if not isinstance(history, int) or history < 1:
-            raise ArtifactError(f"{self.path}: the card's history must be an integer >= 1, got {history!r}")
-        self.history = history
+    policy = load_victim(path, task=None, trust=trust, algo=algo)
+    history = policy.card.get("history", 1)
+    if not isinstance(history, int) or history < 1:
+        raise ArtifactError(f"{policy.path}: the card's history must be an integer >= 1, got {history!r}")
+    method = policy.card.get("method", "rl")
+    if method not in METHODS:
+        raise ArtifactError(f"{policy.path}: the card's method must be one of {', '.join(METHODS)}, got {method!r}")
+    return policy, history, method
+
+
+def check_policy(policy: Any, history: int, method: str, spec: ArenaSpec) -> None:
+    """Raise :class:`ArtifactError` unless ``policy`` maps ``history`` stacked attacker observations of ``spec``
+    to ``[-1, 1]^N`` (``rl``) or ``[-1, 1]^M`` (``paad``)."""
+    k = history
+    out, what = (spec.obs_dim, "perturbations") if method == "rl" else (spec.act_dim, "directions in the victim's action space")
+    if (policy.obs_dim, policy.act_dim) != (k * spec.attacker_obs_dim, out):
+        stacked = f" x {k} stacked steps" if k > 1 else ""
+        raise ArtifactError(
+            f"{policy.path}: a{' PA-AD' if method == 'paad' else 'n'} attacker for {spec.task} maps observations "
+            f"({k * spec.attacker_obs_dim},) = [x_t ({spec.obs_dim}), t/T, budget left, allowed]{stacked} to {what} "
+            f"({out},), but this policy maps ({policy.obs_dim},) to ({policy.act_dim},); train it on the arena's "
+            f"attacker role view of {spec.task}"
+        )
+    if not (np.allclose(policy.act_low, -1.0) and np.allclose(policy.act_high, 1.0)):
+        raise ArtifactError(
+            f"{policy.path}: an attacker's actions live in [-1, 1], but this policy's action bounds are "
+            f"[{policy.act_low}, {policy.act_high}]; train it on the arena's attacker role view"
+        )
+
+
+class History:
+    """The last ``k`` attacker observations per row, oldest first (supersuit's ``frame_stack_v1`` layout)."""
+
+    def __init__(self, k: int) -> None:
+        self.k = k
         self._stack: np.ndarray | None = None
 
-    def setup(self, spec: ArenaSpec) -> None:
-        p = self.policy
-        k = self.history
-        if (p.obs_dim, p.act_dim) != (k * spec.attacker_obs_dim, spec.obs_dim):
-            stacked = f" x {k} stacked steps" if k > 1 else ""
-            raise ArtifactError(
-                f"{self.path}: an attacker for {spec.task} maps observations ({k * spec.attacker_obs_dim},) = "
-                f"[x_t ({spec.obs_dim}), t/T, budget left, allowed]{stacked} to actions ({spec.obs_dim},), but "
-                f"this policy maps ({p.obs_dim},) to ({p.act_dim},); train it on the arena's attacker role view "
-                f"of {spec.task}"
-            )
-        if not (np.allclose(p.act_low, -1.0) and np.allclose(p.act_high, 1.0)):
-            raise ArtifactError(
-                f"{self.path}: an attacker's actions live in [-1, 1]^N, but this policy's action bounds are "
-                f"[{p.act_low}, {p.act_high}]; train it on the arena's attacker role view"
-            )
-        super().setup(spec)
+    def reset(self) -> None:
+        self._stack = None  # a fresh stack of zeros at the episode's first push
 
-    def reset(self, seeds: Sequence[int] | int) -> None:
-        super().reset(seeds)
-        self._stack = None  # a fresh stack of zeros at the episode's first act
-
-    def _stacked(self, obs: np.ndarray) -> np.ndarray:
-        """The last ``history`` attacker observations per row, oldest first (supersuit's layout)."""
-        if self.history == 1:
+    def push(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float64)
+        if self.k == 1:
             return obs
         n, d = obs.shape
         if self._stack is None:
-            self._stack = np.zeros((n, self.history * d))
+            self._stack = np.zeros((n, self.k * d))
         elif self._stack.shape[0] != n:
             raise RuntimeError(
-                f"{type(self).__name__} stacks {self.history} steps per row: it was reset for "
-                f"{self._stack.shape[0]} rows but got {n}; call reset(seeds) with one seed per row"
+                f"a learned attacker stacks {self.k} steps per row: it was reset for {self._stack.shape[0]} rows "
+                f"but got {n}; call reset(seeds) with one seed per row"
             )
         self._stack[:, :-d] = self._stack[:, d:]
         self._stack[:, -d:] = obs
         return self._stack
 
+
+def load_learned(path: str | os.PathLike[str], victim: Any = None, trust: bool = False, algo: str | None = None) -> BaseAgent:
+    """The attacker of a learned policy's zip: :class:`LearnedAttacker`, or :class:`~osrl_arena.attacks.paad.PAAD`
+    (which needs the ``victim`` it attacks) when the card's ``method`` is ``paad``."""
+    policy, history, method = load_policy(path, trust=trust, algo=algo)
+    if method == "paad":
+        from osrl_arena.attacks.paad import PAAD
+
+        if victim is None:
+            raise ConfigError(f"{policy.path} is a PA-AD director, white-box on the victim: make_attacker('learned:{path}', victim)")
+        steps = policy.card.get("paad_steps", 10)
+        return PAAD(victim, director=policy, history=history, steps=steps)
+    return LearnedAttacker(policy, history)
+
+
+class LearnedAttacker(BaseAgent):
+    """A trained attacker policy that outputs the perturbation (load it with :func:`load_learned`)."""
+
+    role = "attacker"
+
+    def __init__(self, policy: Any, history: int = 1) -> None:
+        super().__init__()
+        self.policy = policy
+        self.path = policy.path
+        self.name = f"learned:{policy.name}"
+        self.history = history
+        self._frames = History(history)
+
+    def setup(self, spec: ArenaSpec) -> None:
+        check_policy(self.policy, self.history, "rl", spec)
+        super().setup(spec)
+
+    def reset(self, seeds: Sequence[int] | int) -> None:
+        super().reset(seeds)
+        self._frames.reset()
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         spec = self._spec()
         x, allowed = split_attacker_obs(obs, spec, type(self).__name__)
-        policy_in = self._stacked(np.asarray(obs, dtype=np.float64))
+        policy_in = self._frames.push(obs)
         a = np.asarray(self.policy.act(policy_in), dtype=np.float64).reshape(x.shape)
         a = np.where(np.isfinite(a), a, 0.0)
         a[~allowed] = 0.0

@@ -24,7 +24,8 @@ name                   attacker                                               ne
                                                                               critic on its card
 ``rs-mad``             robust Sarsa + action difference, SA_DDPG's ratio      same
 ``learned:<path>``     :class:`~osrl_arena.attacks.learned.LearnedAttacker`   an SB3 zip (``algo=`` or a
-                                                                              card)
+                       (perturbation out) or :class:`~osrl_arena.attacks.      card); PA-AD: the victim
+                       paad.PAAD` (PA-AD director), by the card's ``method``
 =====================  =====================================================  ===========================
 
 Attack modules are imported when an attacker is made (Gymnasium's lazy entry points), so importing this
@@ -81,10 +82,10 @@ def make_attacker(name: str, victim: Any = None, **kw: Any) -> Any:
         path = name[len("learned:") :]
         if not path:
             raise ConfigError("a learned attacker needs a path: 'learned:path/to/attacker.zip'")
-        from osrl_arena.attacks.learned import LearnedAttacker
+        from osrl_arena.attacks.learned import load_learned
 
         try:
-            return LearnedAttacker(path, **kw)
+            return load_learned(path, victim, **kw)
         except TypeError as err:
             raise ConfigError(f"attacker 'learned': bad options {sorted(kw)} (accepted: trust, algo): {err}") from err
     if name not in _REGISTRY:

@@ -52,6 +52,7 @@ from typing import Any, Callable, Mapping
 import gymnasium as gym
 import numpy as np
 
+from osrl_arena.attacks.learned import METHODS
 from osrl_arena.env.tasks import get_task
 from osrl_arena.env.threat import SCHEDULES
 
@@ -74,6 +75,8 @@ class AttackerTrainConfig:
     eps_unit: str = field(default="raw", metadata={"help": "unit of eps: raw, or scale (SA_DDPG's per-feature units: the victim card's obs_scale)"})
     attack_rate: float = field(default=1.0, metadata={"help": "rho, the fraction of steps that may be attacked"})
     schedule: str = field(default="bernoulli", metadata={"help": "attack schedule: " + ", ".join(SCHEDULES)})
+    method: str = field(default="rl", metadata={"help": "what PPO learns: rl, the perturbation itself (SA-RL / ATLA); paad, a direction in the victim's action space that PA-AD's gradient actor turns into the perturbation (osrl_arena.attacks.paad)"})
+    paad_steps: int = field(default=10, metadata={"help": "PGD steps of PA-AD's actor (method paad)"})
     history: int = field(default=1, metadata={"help": "stack the last k attacker observations (supersuit)"})
     max_episode_steps: int | None = field(default=None, metadata={"help": "episode length T (default: the task's)"})
     timesteps: int = field(default=300_000, metadata={"help": "total environment steps (all envs together)"})
@@ -105,11 +108,13 @@ class AttackerTrainConfig:
             raise ValueError(f"attack_rate must be in [0, 1], got {self.attack_rate}")
         if self.eps_unit not in EPS_UNITS:
             raise ValueError(f"eps_unit must be one of {', '.join(EPS_UNITS)}, got {self.eps_unit!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
         if self.vec_env not in VEC_ENVS:
             raise ValueError(f"vec_env must be one of {', '.join(VEC_ENVS)}, got {self.vec_env!r}")
-        positive = ("history", "timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
+        positive = ("paad_steps", "history", "timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
                     "eval_every", "eval_episodes", "torch_threads")
         for name in positive:
             if getattr(self, name) < 1:
@@ -174,14 +179,17 @@ def make_attacker_env(cfg: AttackerTrainConfig, monitor: bool = True) -> gym.Env
     """The attacker role view of ``cfg`` (task and eps resolved), with its own victim and shield."""
     import torch
 
-    from osrl_arena.env.role import role_env
+    from osrl_arena.env.role import RoleEnv, stack_history
 
     # Also runs in SubprocVecEnv workers: one torch thread each, as in the main process (osrl_arena.cli).
     torch.set_num_threads(cfg.torch_threads)
     victim, shield = _agents(cfg)
-    env = role_env(
-        str(cfg.task), "attacker", {"victim": victim, "shield": shield}, history=cfg.history, **cfg.arena_kwargs(victim)
-    )
+    env: gym.Env = RoleEnv(str(cfg.task), "attacker", {"victim": victim, "shield": shield}, **cfg.arena_kwargs(victim))
+    if cfg.method == "paad":
+        from osrl_arena.attacks.paad import DirectorView
+
+        env = DirectorView(env, victim, steps=cfg.paad_steps)
+    env = stack_history(env, cfg.history)
     if monitor:
         from stable_baselines3.common.monitor import Monitor
 
@@ -403,7 +411,9 @@ def _check_same_run(run: Path, cfg: AttackerTrainConfig) -> None:
     cfg_file = run / "config.json"
     if not cfg_file.exists():
         return
-    saved = json.loads(cfg_file.read_text())
+    # A field the saved run predates has its default (the run was made with it).
+    saved = {f.name: f.default for f in dataclasses.fields(cfg) if f.default is not dataclasses.MISSING}
+    saved.update(json.loads(cfg_file.read_text()))
     mine = asdict(cfg)
     diff = sorted(k for k in set(saved) | set(mine) if k not in _FREE_FIELDS and saved.get(k) != mine.get(k))
     if diff:
@@ -597,6 +607,7 @@ def ship_attacker(
         "role": "attacker",
         "task": cfg.task,
         "algo": "ppo",
+        "method": cfg.method,
         "history": cfg.history,
         "action_low": [-1.0] * spaces.act_shape[0],
         "action_high": [1.0] * spaces.act_shape[0],
@@ -613,6 +624,7 @@ def ship_attacker(
             "victim_sha256": victim.sha256,
             "shield": getattr(shield, "name", cfg.shield),
             "shield_sha256": str(getattr(dyn, "sha256", "") or ""),
+            **({"paad_steps": cfg.paad_steps} if cfg.method == "paad" else {}),
             "eps": cfg.eps,
             "eps_unit": cfg.eps_unit,
             "attack_rate": cfg.attack_rate,

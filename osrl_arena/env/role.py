@@ -52,7 +52,10 @@ class RoleEnv(gym.Env):
                 f"the {role} view needs a fixed victim: role_env(..., others={{'victim': load_victim(NAME)}})"
             )
         self.role, self.others = role, others
-        self._rows = Layout([0])  # reset() lays out each episode by its seed
+        #: The episode's batch layout and seeds (:func:`osrl_arena.env.play.role_seeds`), set by reset(): a
+        #: wrapper that acts for this role with an agent of its own seeds it as the batched engine would.
+        self.layout = Layout([0])
+        self.episode_seeds: dict[str, int] = {}
         self.arena = ArenaEnv(task=task, **arena_kwargs)
         self.render_mode = self.arena.render_mode
         self.spec_ = self.arena.spec
@@ -75,22 +78,22 @@ class RoleEnv(gym.Env):
                 return reward
             if who == self.role:
                 return reward
-            action = self._rows.act(self.others[who], arena.observe(who)[None])[0]
+            action = self.layout.act(self.others[who], arena.observe(who)[None])[0]
             arena.step(action)
             if who == "victim":
                 reward += arena.rewards[self.role]
                 self._notify()
 
     def _notify(self) -> None:
-        self._rows.observe(self._observers, {k: np.asarray(v)[None] for k, v in self.arena.infos["victim"].items()})
+        self.layout.observe(self._observers, {k: np.asarray(v)[None] for k, v in self.arena.infos["victim"].items()})
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         episode_seed = int(self.np_random.integers(2**31 - 1))
-        seeds = role_seeds(episode_seed)
-        self._rows = Layout([episode_seed])
+        seeds = self.episode_seeds = role_seeds(episode_seed)
+        self.layout = Layout([episode_seed])
         for who, agent in self.others.items():
-            agent.reset(self._rows.seeds([seeds[who]]))
+            agent.reset(self.layout.seeds([seeds[who]]))
         self.arena.reset(seed=seeds["env"])
         self._advance()
         return self.arena.observe(self.role), {}
@@ -136,8 +139,12 @@ def role_env(
         history: stack the last ``history`` observations (supersuit ``frame_stack_v1``).
         arena_kwargs: eps, attack_rate, schedule, ... as for :func:`osrl_arena.env`.
     """
+    return stack_history(RoleEnv(task, role, others, **arena_kwargs), history)
+
+
+def stack_history(env: gym.Env, history: int) -> gym.Env:
+    """``env`` with its last ``history`` observations stacked, oldest first (supersuit ``frame_stack_v1``)."""
     history = positive_int("history", history, 4, "or 1 for no stacking")
-    env: gym.Env = RoleEnv(task, role, others, **arena_kwargs)
     if history > 1:
         import supersuit
 

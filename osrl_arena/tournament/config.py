@@ -194,14 +194,14 @@ def _check_attacker(field: str, name: str, task: str) -> None:
 
 def _check_learned(field: str, path: str, task: str) -> None:
     """Load a learned attacker (tensors only) and check it against the task's attacker role, before any row."""
-    from osrl_arena.attacks.learned import LearnedAttacker
+    from osrl_arena.attacks.learned import check_policy, load_policy
     from osrl_arena.env.arena import ArenaEnv
 
     try:
-        attacker = LearnedAttacker(path)
+        policy, history, method = load_policy(path)
         arena = ArenaEnv(task=task, eps=0.0)
         try:
-            attacker.setup(arena.spec)
+            check_policy(policy, history, method, arena.spec)
         finally:
             arena.close()
     except (ArenaError, FileNotFoundError) as err:
