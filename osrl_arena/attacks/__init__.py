@@ -8,7 +8,10 @@ module                 attack
 ``pgd``                projected signed-gradient ascent, random start, best iterate kept
 ``timed``              strategically-timed attack: fire only where the damage is largest
 ``shield_aware``       PGD inside the OSRL shield's beta-ball, so the shield never fires
+``drift_aware``        shield-aware inside every test of a drift shield
+``sa_ddpg``            SA_DDPG's own attacks: sa-critic, mad, rs, rs-mad
 ``learned``            a trained SB3 attacker policy, loaded without unpickling
+``paad``               PA-AD: a learned director picks a direction in action space, PGD follows it
 ``registry``           ``make_attacker(name, victim, **kw)``
 ``common``             shared objective, geometry, float-exact repair, projected ascent
 =====================  =========================================================================
@@ -30,6 +33,7 @@ _LAZY = {
     "ShieldAware": "osrl_arena.attacks.shield_aware",
     "InBounds": "osrl_arena.attacks.common",
     "LearnedAttacker": "osrl_arena.attacks.learned",
+    "PAAD": "osrl_arena.attacks.paad",
 }
 
 __all__ = ["ATTACKER_NAMES", "make_attacker", *_LAZY]
