@@ -6,6 +6,11 @@ observation, whose action is the perturbation and whose reward is the negative t
 role view (:func:`osrl_arena.env.role.role_env`) is exactly that MDP, with a fixed victim and shield, so
 the attacker trains with stable-baselines3's PPO as on any Gymnasium env.
 
+With ``method="paad"`` PPO learns PA-AD's director instead (Sun et al. 2022): in
+:class:`osrl_arena.attacks.paad.DirectorView` its action is a direction in the victim's action space, and
+PA-AD's gradient actor turns it into the perturbation; the card says ``method: "paad"``, so
+``make_attacker("learned:...", victim)`` plays it as :class:`~osrl_arena.attacks.paad.PAAD`.
+
 A run lives in one folder (the layout of :mod:`osrl_arena.victims.training`)::
 
     RUN/config.json                 the AttackerTrainConfig (task and eps resolved)

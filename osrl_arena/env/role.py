@@ -139,6 +139,7 @@ def role_env(
         history: stack the last ``history`` observations (supersuit ``frame_stack_v1``).
         arena_kwargs: eps, attack_rate, schedule, ... as for :func:`osrl_arena.env`.
     """
+    history = positive_int("history", history, 4, "or 1 for no stacking")  # before the arena is made
     return stack_history(RoleEnv(task, role, others, **arena_kwargs), history)
 
 
