@@ -40,6 +40,7 @@ Config (TOML)::
     ship_episodes = 20                               # optional: each card's evaluation
     [train]                                          # AttackerTrainConfig fields for every best response
     timesteps = 100000
+    method = "paad"                                  # optional: PA-AD directors as best responses
 """
 
 from __future__ import annotations
