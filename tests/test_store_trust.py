@@ -61,6 +61,20 @@ def _sql(db, query, *args):
         con.close()
 
 
+def test_rows_record_the_dynamics_model_s_sha256(played):
+    from osrl_arena.dynamics.artifact import artifact_stem, read_card
+    from osrl_arena.shields.presets import make_shield
+
+    db, _ = played
+    rows = _sql(db, "SELECT DISTINCT victim, shield, shield_sha256 FROM episodes")
+    shielded = [(v, s, sha) for v, s, sha in rows if s != "passthrough"]
+    assert shielded
+    for victim, shield, sha in shielded:
+        assert sha == make_shield(shield, victim).dynamics.sha256 != ""
+    assert {sha for _, s, sha in rows if s == "passthrough"} == {""}
+    assert read_card(artifact_stem(shielded[0][0], "mlp"))["sha256"] == shielded[0][2]  # osrl-paper's model
+
+
 def test_a_changed_dynamics_model_or_learned_attacker_never_reuses_the_old_rows(played, tmp_path):
     db = _copy(played, tmp_path)
     _, t = played

@@ -133,4 +133,5 @@ def load_dynamics(path: str | Path) -> tuple[DynamicsModel, dict[str, Any]]:
         model.load_state_dict(tensors, strict=True)
     except (KeyError, ValueError, RuntimeError) as err:
         raise ArtifactError(f"{pt}: weights do not fit the card's model {card.get('model')}: {one_line(str(err))}") from err
+    model.sha256 = digest  # what a shield built on it records of it (attacker cards, tournament rows)
     return model.eval(), card
