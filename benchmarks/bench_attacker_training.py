@@ -9,6 +9,13 @@ shield's turn and the arena's bookkeeping. The victim is the task's shipped one 
 ``ddpg-hopper``) where it is in ``policies/``; otherwise an untrained DDPG of the same architecture
 (256-256, so the same cost per step), shipped to a temporary folder, stands in, and the table says so.
 
+``--victim``, ``--shield``, ``--eps-unit`` and ``--methods`` time another match: e.g. a PA-AD director
+(``paad``: the role view's action is a direction, turned into the perturbation by a ``--paad-steps`` PGD actor)
+against a drift shield, beside SA-RL (``rl``) and bare PPO::
+
+    python benchmarks/bench_attacker_training.py --tasks Hopper-v5 --victim zhang2020-ddpg-hopper \
+        --shield osrl-drift-projected --eps 0.075 --eps-unit scale --methods rl paad --paad-steps 3 --steps 4096
+
 Bare and role timings alternate, so drift in the machine's load hits both; each figure is the median over
 ``--repeats``.
 """
@@ -20,7 +27,6 @@ import os
 import statistics
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -81,29 +87,39 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-envs", type=int, default=2)
     parser.add_argument("--vec-env", choices=("subproc", "dummy"), default="subproc")
     parser.add_argument("--eps", type=float, default=None, help="attack eps (default: each task's middle paper eps)")
+    parser.add_argument("--eps-unit", choices=("raw", "scale"), default="raw")
+    parser.add_argument("--victim", help="the victim (default: each task's shipped DDPG, or a stand-in)")
+    parser.add_argument("--shield", default="passthrough", help="the fixed shield preset")
+    parser.add_argument("--methods", nargs="+", choices=("rl", "paad"), default=["rl"], help="attacker methods to time")
+    parser.add_argument("--paad-steps", type=int, default=10, help="PGD steps of PA-AD's actor")
     args = parser.parse_args(argv)
     torch.set_num_threads(int(os.environ.get("OSRL_ARENA_TORCH_THREADS", "1")))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for task in args.tasks:
-            victim, about = _victim_for(task, Path(tmp))
+            victim, about = (args.victim, args.victim) if args.victim else _victim_for(task, Path(tmp))
             n_steps = max(64, args.steps // (2 * args.n_envs))  # two rollouts per timing
-            cfg = AttackerTrainConfig(victim=victim, task=task, eps=args.eps, n_envs=args.n_envs,
-                                      vec_env=args.vec_env, n_steps=n_steps, batch_size=min(256, n_steps * args.n_envs))
             from osrl_arena.attacks.training import resolve_config
 
-            cfg = resolve_config(replace(cfg))
-            bare, role = [], []
+            cfgs = {m: resolve_config(AttackerTrainConfig(
+                victim=victim, task=task, eps=args.eps, eps_unit=args.eps_unit, shield=args.shield, method=m,
+                paad_steps=args.paad_steps, n_envs=args.n_envs, vec_env=args.vec_env, n_steps=n_steps,
+                batch_size=min(256, n_steps * args.n_envs))) for m in args.methods}
+            bare: list[float] = []
+            role: dict[str, list[float]] = {m: [] for m in cfgs}
             for _ in range(args.repeats):
-                bare.append(steps_per_s(cfg, args.steps, role=False))
-                role.append(steps_per_s(cfg, args.steps, role=True))
-            b, r = statistics.median(bare), statistics.median(role)
-            rows.append((task, b, r, about, cfg.eps))
+                bare.append(steps_per_s(cfgs[args.methods[0]], args.steps, role=False))
+                for m, cfg in cfgs.items():
+                    role[m].append(steps_per_s(cfg, args.steps, role=True))
+            b = statistics.median(bare)
+            for m, cfg in cfgs.items():
+                r = statistics.median(role[m])
+                rows.append((task, m, b, r, about, cfg.eps, cfg.eps_unit, cfg.shield))
     print(f"PPO training steps/s, n_envs={args.n_envs}, {args.vec_env} vec env, {args.steps} steps per timing, "
           f"median of {args.repeats} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
-    print(f"{'task':<22}{'bare task':>12}{'attacker view':>15}{'bare/role':>11}  victim (eps)")
-    for task, b, r, about, eps in rows:
-        print(f"{task:<22}{b:>12.0f}{r:>15.0f}{b / r:>10.2f}x  {about} (eps {eps:g})")
+    print(f"{'task':<22}{'method':>7}{'bare task':>12}{'attacker view':>15}{'bare/role':>11}  victim, shield (eps)")
+    for task, m, b, r, about, eps, unit, shield in rows:
+        print(f"{task:<22}{m:>7}{b:>12.0f}{r:>15.0f}{b / r:>10.2f}x  {about}, {shield} (eps {eps:g} {unit})")
 
 
 if __name__ == "__main__":

@@ -76,14 +76,15 @@ def victims_section(cards: list[dict]) -> list[str]:
 
 
 def attackers_section(cards: list[dict]) -> list[str]:
-    out = ["| attacker | victim | shield | eps | PPO steps | episodes | clean | uniform noise | learned |",
-           "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    out = ["| attacker | method | victim | shield | eps | PPO steps | episodes | clean | uniform noise | learned |",
+           "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for c in cards:
         if c.get("role") == "attacker" and "evaluation" in c:
             e = c["evaluation"]
             cells = [_pm(e[k]) if k in e else "—" for k in ("clean", "uniform", "learned")]
             unit = "" if c.get("eps_unit", "raw") == "raw" else f" ({c['eps_unit']})"
-            out.append(f"| `{c['name']}` | `{c['victim']}` | {c['shield']} | {c['eps']:g}{unit} | {c['timesteps']:,} | "
+            method = "PA-AD" if c.get("method") == "paad" else "SA-RL"
+            out.append(f"| `{c['name']}` | {method} | `{c['victim']}` | {c['shield']} | {c['eps']:g}{unit} | {c['timesteps']:,} | "
                        f"{e['episodes']} | " + " | ".join(cells) + " |")
     return out
 
@@ -119,7 +120,8 @@ def render(rows_path: Path, folder: Path) -> str:
         "",
         "## Learned attackers",
         "",
-        "PPO in the attacker role view, every step attackable, against the shield it was trained with (a",
+        "PPO in the attacker role view (SA-RL: the policy outputs the perturbation; PA-AD: a direction in the",
+        "victim's action space that a PGD actor follows), every step attackable, against the shield it was trained with (a",
         "`mix(...)` is a mixed defence: one member per episode); the victim's return over the seeded episodes,",
         "mean ± std, with no attack, under uniform noise in the same eps-ball, and under the learned attacker.",
         "`psro-*` are the best responses of a PSRO run ([psro.md](psro.md)).",

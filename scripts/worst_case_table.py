@@ -54,6 +54,11 @@ def defender_label(victim: str, shield: str) -> str:
     return victim if shield == "passthrough" else f"{victim} + {shield}"
 
 
+def attacker_label(attacker: str) -> str:
+    """A learned attacker by its shipped name (``learned:policies/NAME.zip`` -> ``NAME``); others as they are."""
+    return Path(attacker[len("learned:"):]).stem if attacker.startswith("learned:") else attacker
+
+
 def family(victim: str) -> str:
     """A victim's name without its task suffix (``zhang2020-sa-ddpg-convex-ant`` -> ``zhang2020-sa-ddpg-convex``)."""
     return victim.rsplit("-", 1)[0]
@@ -63,7 +68,8 @@ def task_section(df: pd.DataFrame) -> tuple[list[str], str, dict[str, bool]]:
     """Markdown lines for one (task, eps), the one-line finding, and for each shielded defence (victim
     family + shield) whether its worst case beats every undefended victim's, CIs separated."""
     task, eps, unit = df["task"].iloc[0], float(df["eps"].iloc[0]), df["eps_unit"].iloc[0]
-    df = df.assign(defender=[defender_label(v, s) for v, s in zip(df["victim"], df["shield"])])
+    df = df.assign(defender=[defender_label(v, s) for v, s in zip(df["victim"], df["shield"])],
+                   attacker=df["attacker"].map(attacker_label))
     defenders = list(dict.fromkeys(df["defender"]))
     attackers = ["none"] + sorted(a for a in df["attacker"].unique() if a != "none")
     cells = {(d, a): _cell(g["return"].to_numpy()) for (d, a), g in df.groupby(["defender", "attacker"])}

@@ -209,3 +209,33 @@ def test_every_shipped_psro_best_response(card_path: Path) -> None:
                        victim, seed=0, env=arena)
     assert math.isclose(rec.return_, card["evaluation"]["learned"]["returns"][0], rel_tol=1e-6)
     assert rec.attacked_steps == rec.length and rec.detections > 0  # it perturbs, and its defence is in play
+
+
+PAAD = sorted(policies_dir().glob("paad-*.json"))
+
+
+@pytest.mark.parametrize("card_path", PAAD, ids=[p.stem for p in PAAD])
+def test_every_shipped_paad_director(card_path: Path) -> None:
+    """sha256 as carded (its victim's and its shield's dynamics model's too), loads as PA-AD for its victim,
+    replays its first card episode against its defence in the card's eps unit."""
+    import hashlib
+
+    from osrl_arena.attacks.paad import PAAD as PAADAttacker
+    from osrl_arena.attacks.training import AttackerTrainConfig
+    from osrl_arena.env import ArenaEnv
+    from osrl_arena.env.play import play_episode
+    from osrl_arena.shields.presets import make_shield
+
+    card = json.loads(card_path.read_text())
+    zip_path = card_path.with_suffix(".zip")
+    assert hashlib.sha256(zip_path.read_bytes()).hexdigest() == card["sha256"]
+    victim = load_victim(card["victim"])
+    assert victim.sha256 == card["victim_sha256"]
+    cfg = AttackerTrainConfig(**card["hyperparameters"])
+    shield = make_shield(cfg.shield, card["victim"])
+    assert card["method"] == cfg.method == "paad" and card["paad_steps"] == cfg.paad_steps
+    assert card["shield_sha256"] == shield.dynamics.sha256
+    attacker = make_attacker(f"learned:{zip_path}", victim)
+    assert isinstance(attacker, PAADAttacker) and attacker.steps == card["paad_steps"]
+    rec = play_episode(attacker, shield, victim, seed=0, env=ArenaEnv(task=card["task"], **cfg.arena_kwargs(victim)))
+    assert math.isclose(rec.return_, card["evaluation"]["learned"]["returns"][0], rel_tol=1e-6)
