@@ -153,6 +153,7 @@ def test_ray_backend_gives_the_same_rows(reference, tmp_path):
     pd.testing.assert_frame_equal(_rows(db), _rows(ref_db))
 
 
+@pytest.mark.slow  # 11 s; the SIGKILL test above plays its rows with the same 2-worker pool and compares them too
 def test_local_pool_gives_the_same_rows(reference, tmp_path):
     ref_db, t = reference
     db = tmp_path / "pool.db"
