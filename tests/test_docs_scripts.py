@@ -83,6 +83,12 @@ def test_worst_case_table_regenerates_the_committed_doc(tmp_path: Path):
     assert "## Findings" in out.read_text()
 
 
+def test_larger_eps_table_regenerates_the_committed_doc(tmp_path: Path):
+    out = tmp_path / "l.md"
+    assert _run("worst_case_table.py", ["--db", str(REPO / "docs" / "data" / "larger_eps.csv.gz"), "--out", str(out)]) == 0
+    assert out.read_text() == (REPO / "docs" / "larger_eps.md").read_text()
+
+
 def test_psro_table_regenerates_the_committed_doc(tmp_path: Path):
     out = tmp_path / "p.md"
     argv = ["--config", str(REPO / "experiments" / "psro" / "invertedpendulum.toml"),
