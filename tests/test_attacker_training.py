@@ -186,23 +186,29 @@ def test_every_shipped_attacker(card_path: Path) -> None:
 PSRO = sorted(policies_dir().glob("psro-*.json"))
 
 
-@pytest.mark.parametrize("card_path", PSRO, ids=[p.stem for p in PSRO])
-def test_every_shipped_psro_best_response(card_path: Path) -> None:
-    """sha256 as carded, loads for its victim, replays its first card episode against its (mixed) defence in
-    the card's eps unit. A best response need not beat noise: PSRO ships what the oracle found."""
+def _carded(card_path: Path):
+    """``(card, zip, victim, training config)`` of a shipped attacker; its and its victim's sha256 as carded."""
     import hashlib
 
     from osrl_arena.attacks.training import AttackerTrainConfig
-    from osrl_arena.env import ArenaEnv
-    from osrl_arena.env.play import play_episode
-    from osrl_arena.shields.presets import make_shield
 
     card = json.loads(card_path.read_text())
     zip_path = card_path.with_suffix(".zip")
     assert hashlib.sha256(zip_path.read_bytes()).hexdigest() == card["sha256"]
     victim = load_victim(card["victim"])
     assert victim.sha256 == card["victim_sha256"]
-    cfg = AttackerTrainConfig(**card["hyperparameters"])
+    return card, zip_path, victim, AttackerTrainConfig(**card["hyperparameters"])
+
+
+@pytest.mark.parametrize("card_path", PSRO, ids=[p.stem for p in PSRO])
+def test_every_shipped_psro_best_response(card_path: Path) -> None:
+    """sha256 as carded, loads for its victim, replays its first card episode against its (mixed) defence in
+    the card's eps unit. A best response need not beat noise: PSRO ships what the oracle found."""
+    from osrl_arena.env import ArenaEnv
+    from osrl_arena.env.play import play_episode
+    from osrl_arena.shields.presets import make_shield
+
+    card, zip_path, victim, cfg = _carded(card_path)
     assert cfg.shield == card["shield"] and card["shield"].startswith("mix(") and card["eps_unit"] == cfg.eps_unit
     arena = ArenaEnv(task=card["task"], **cfg.arena_kwargs(victim))
     rec = play_episode(make_attacker(f"learned:{zip_path}", victim), make_shield(card["shield"], card["victim"]),
@@ -218,20 +224,12 @@ PAAD = sorted(policies_dir().glob("paad-*.json"))
 def test_every_shipped_paad_director(card_path: Path) -> None:
     """sha256 as carded (its victim's and its shield's dynamics model's too), loads as PA-AD for its victim,
     replays its first card episode against its defence in the card's eps unit."""
-    import hashlib
-
     from osrl_arena.attacks.paad import PAAD as PAADAttacker
-    from osrl_arena.attacks.training import AttackerTrainConfig
     from osrl_arena.env import ArenaEnv
     from osrl_arena.env.play import play_episode
     from osrl_arena.shields.presets import make_shield
 
-    card = json.loads(card_path.read_text())
-    zip_path = card_path.with_suffix(".zip")
-    assert hashlib.sha256(zip_path.read_bytes()).hexdigest() == card["sha256"]
-    victim = load_victim(card["victim"])
-    assert victim.sha256 == card["victim_sha256"]
-    cfg = AttackerTrainConfig(**card["hyperparameters"])
+    card, zip_path, victim, cfg = _carded(card_path)
     shield = make_shield(cfg.shield, card["victim"])
     assert card["method"] == cfg.method == "paad" and card["paad_steps"] == cfg.paad_steps
     assert card["shield_sha256"] == shield.dynamics.sha256
