@@ -34,8 +34,9 @@ import torch
 from gymnasium import spaces
 
 from osrl_arena.agents import ArenaSpec
-from osrl_arena.attacks.common import AscentResult, GradientAttack, Objective, projected_ascent, random_start
+from osrl_arena.attacks.common import AscentResult, Objective
 from osrl_arena.attacks.learned import History, check_policy
+from osrl_arena.attacks.pgd import PGD
 from osrl_arena.env.arena import as_action, shape_check
 from osrl_arena.env.role import RoleEnv
 from osrl_arena.env.threat import check_finite
@@ -57,7 +58,7 @@ class DirectionObjective(Objective):
         return cos + torch.linalg.vector_norm(change, dim=-1)
 
 
-class PAAD(GradientAttack):
+class PAAD(PGD):
     """``PAAD(victim, director=None, history=1, steps=10)``: PA-AD; see the module docstring.
 
     ``director``: a loaded attacker policy (:func:`osrl_arena.attacks.learned.load_policy`) trained on
@@ -68,10 +69,7 @@ class PAAD(GradientAttack):
     objective_class = DirectionObjective
 
     def __init__(self, victim: Any, director: Any = None, history: int = 1, steps: int = 10) -> None:
-        super().__init__(victim, "action")
-        if isinstance(steps, bool) or int(steps) != steps or steps < 1:
-            raise ConfigError(f"PA-AD's actor needs steps, an integer >= 1, got {steps!r}")
-        self.steps = int(steps)
+        super().__init__(victim, "action", steps=steps)  # PGD's defaults: step eps / steps, best point kept
         self.policy = director
         self.history = int(history)
         self._frames = History(self.history)
@@ -105,16 +103,13 @@ class PAAD(GradientAttack):
         self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, values: bool = False,
         row_ids: np.ndarray | None = None, directions: np.ndarray | None = None,
     ) -> AscentResult:
-        """The actor on rows ``x`` (R, N) inside the box ``[lo, hi]`` (a-units), toward ``directions`` (R, M)."""
+        """PGD on rows ``x`` (R, N) inside the box ``[lo, hi]`` (a-units), toward ``directions`` (R, M)."""
         if directions is None:
             raise ConfigError("PA-AD's actor needs one direction per row")
         obj = self._objective()
-        ids = np.arange(len(x)) if row_ids is None else np.asarray(row_ids)
         assert isinstance(obj, DirectionObjective)
-        return projected_ascent(
-            obj, x, random_start(u, lo, hi), lambda a: np.clip(a, lo, hi), self.steps, 1.0 / self.steps,
-            fgsm_origin="start", row_ids=ids, ref=obj.directed(x, directions, ids),
-        )
+        ids = np.arange(len(x)) if row_ids is None else np.asarray(row_ids)
+        return super().attack_rows(x, lo, hi, u, row_ids=ids, ref=obj.directed(x, directions, ids))
 
     def __repr__(self) -> str:
         sha = getattr(self.policy, "sha256", "")

@@ -41,9 +41,10 @@ class PGD(GradientAttack):
 
     def attack_rows(
         self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray, values: bool = False,
-        row_ids: np.ndarray | None = None,
+        row_ids: np.ndarray | None = None, ref: Any = None,
     ) -> AscentResult:
-        """PGD on rows ``x`` (R, N) inside the box ``[lo, hi]`` (a-units), starts drawn from ``u``."""
+        """PGD on rows ``x`` (R, N) inside the box ``[lo, hi]`` (a-units), starts drawn from ``u``; ``ref``: the
+        objective's per-row constant, if not its own :meth:`~osrl_arena.attacks.common.Objective.reference`."""
         zero_ok = ((lo <= 0) & (hi >= 0)).all(axis=1)
         return projected_ascent(
             self._objective(),
@@ -55,4 +56,5 @@ class PGD(GradientAttack):
             fgsm_origin="zero" if self.objective == "critic" else "start",
             zero_ok=zero_ok,
             row_ids=row_ids,
+            ref=ref,
         )

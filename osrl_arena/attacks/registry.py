@@ -24,8 +24,8 @@ name                   attacker                                               ne
                                                                               critic on its card
 ``rs-mad``             robust Sarsa + action difference, SA_DDPG's ratio      same
 ``learned:<path>``     :class:`~osrl_arena.attacks.learned.LearnedAttacker`   an SB3 zip (``algo=`` or a
-                       (perturbation out) or :class:`~osrl_arena.attacks.      card); PA-AD: the victim
-                       paad.PAAD` (PA-AD director), by the card's ``method``
+                       (outputs the perturbation), or, when the card's        card); PA-AD: the victim
+                       ``method`` is ``paad``, :class:`~.paad.PAAD`
 =====================  =====================================================  ===========================
 
 Attack modules are imported when an attacker is made (Gymnasium's lazy entry points), so importing this
