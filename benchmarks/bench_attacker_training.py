@@ -2,7 +2,7 @@
 
     python benchmarks/bench_attacker_training.py --tasks InvertedPendulum-v5 Hopper-v5 --steps 8192 --repeats 2
 
-Both sides train SB3 PPO with the same hyperparameters (``AttackerTrainConfig``'s defaults, ``n_steps``
+Both sides train SB3 PPO with the same hyperparameters (``RoleTrainConfig``'s defaults, ``n_steps``
 scaled so each timing holds whole rollouts), the same ``--n-envs`` and the same vec env (``--vec-env``). The
 role view adds, per task step, the victim's forward pass (an SB3 MLP on a batch padded to 16 rows), the
 shield's turn and the arena's bookkeeping. The victim is the task's shipped one (``ddpg-invertedpendulum``,
@@ -32,7 +32,7 @@ from pathlib import Path
 import gymnasium as gym
 import torch
 
-from osrl_arena.attacks.training import AttackerTrainConfig, make_vec_env
+from osrl_arena.attacks.training import RoleTrainConfig, make_vec_env
 from osrl_arena.victims.sb3 import policies_dir, ship_victim
 
 SHIPPED = {"InvertedPendulum-v5": "ddpg-invertedpendulum", "Hopper-v5": "ddpg-hopper"}
@@ -61,7 +61,7 @@ def _bare_vec_env(task: str, n_envs: int, vec_env: str):
     return SubprocVecEnv(fns) if vec_env == "subproc" else DummyVecEnv(fns)
 
 
-def steps_per_s(cfg: AttackerTrainConfig, steps: int, role: bool) -> float:
+def steps_per_s(cfg: RoleTrainConfig, steps: int, role: bool) -> float:
     """Environment steps per second of ``model.learn(steps)`` (collection and updates), env made outside."""
     from stable_baselines3 import PPO
 
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> None:
             n_steps = max(64, args.steps // (2 * args.n_envs))  # two rollouts per timing
             from osrl_arena.attacks.training import resolve_config
 
-            cfgs = {m: resolve_config(AttackerTrainConfig(
+            cfgs = {m: resolve_config(RoleTrainConfig(
                 victim=victim, task=task, eps=args.eps, eps_unit=args.eps_unit, shield=args.shield, method=m,
                 paad_steps=args.paad_steps, n_envs=args.n_envs, vec_env=args.vec_env, n_steps=n_steps,
                 batch_size=min(256, n_steps * args.n_envs))) for m in args.methods}

@@ -34,10 +34,13 @@ its rows independently: no reduction across rows may feed back into a row's acti
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Any, Protocol, Sequence, runtime_checkable
 
 import numpy as np
+
+from osrl_arena.errors import ConfigError
 
 ROLES = ("attacker", "shield", "victim")
 
@@ -104,6 +107,12 @@ class ArenaSpec:
 
     def first_step(self, shield_obs: np.ndarray) -> np.ndarray:
         return shield_obs[..., -1] > 0.5
+
+    def corrected_obs(self, shield_obs: np.ndarray, correction: np.ndarray) -> np.ndarray:
+        """A shield's output when it acts by correction (the shield role view, a learned shield):
+        ``clip(x~ + eps * clip(a, -1, 1), low, high)``, which always reaches the truth (within eps of x~)."""
+        a = np.clip(correction, -1.0, 1.0)
+        return np.minimum(np.maximum(self.perturbed_obs(shield_obs) + self.eps * a, self.low), self.high)
 
 
 @runtime_checkable
@@ -226,3 +235,117 @@ class ConstantVictim(BaseAgent):
     def act(self, obs: np.ndarray) -> np.ndarray:
         self._spec()
         return self._row[None].repeat(obs.shape[0], axis=0)
+
+
+# ------------------------------------------------------------------------------------------- mixtures
+
+#: Second word of each row's member-draw RNG seed (keeps the draw apart from the members' own RNGs).
+MIX_STREAM = 0x4D1C
+_MIX = re.compile(r"^mix\((.*)\)$")
+
+
+def parse_mixture(spec: str) -> list[tuple[str, float]]:
+    """``"mix(a:0.7,b:0.3)"`` -> ``[("a", 0.7), ("b", 0.3)]``; weights positive and finite, names distinct.
+
+    A member's name may hold colons itself (``learned:policies/x.zip:0.5``): the weight is after the last.
+    The weights need not sum to 1: they are normalised.
+    """
+    m = _MIX.match(spec.strip())
+    hint = 'write it as "mix(NAME:WEIGHT,NAME:WEIGHT,...)", e.g. "mix(osrl-paper-v2:0.7,passthrough:0.3)"'
+    if not m or not m.group(1).strip():
+        raise ConfigError(f"mixture {spec!r}: {hint}")
+    out: list[tuple[str, float]] = []
+    for part in m.group(1).split(","):
+        name, sep, weight = part.strip().rpartition(":")
+        try:
+            w = float(weight)
+        except ValueError:
+            w = float("nan")
+        if not sep or not name or not np.isfinite(w) or w <= 0:
+            raise ConfigError(f"mixture {spec!r}: member {part.strip()!r} needs a positive weight; {hint}")
+        if name.startswith("mix("):
+            raise ConfigError(f"mixture {spec!r}: a member cannot be a mixture itself")
+        out.append((name, w))
+    names = [n for n, _ in out]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"mixture {spec!r}: a member appears twice; add up its weights instead")
+    return out
+
+
+def is_mixture(name: str) -> bool:
+    """Does ``name`` spell a mixture, ``mix(...)``?"""
+    return name.strip().startswith("mix(")
+
+
+def mixture_spec(weights: dict[str, float], digits: int = 6) -> str:
+    """The ``mix(...)`` string of ``{name: weight}`` (members of weight 0 left out), weights rounded."""
+    parts = [f"{name}:{round(float(w), digits):g}" for name, w in weights.items() if round(float(w), digits) > 0]
+    if not parts:
+        raise ConfigError(f"a mixture needs a member of positive weight, got {weights}")
+    return "mix(" + ",".join(parts) + ")"
+
+
+class Mixture(BaseAgent):
+    """A mixed strategy of one role: each episode plays one member, drawn with probability ``weights``.
+
+    A zero-sum game's equilibrium is a mixture, and a best response to it (the next policy of a PSRO loop)
+    must train against the mixture, not one of its members: ``make_shield("mix(osrl-paper-v2:0.7,
+    passthrough:0.3)", victim)`` is a mixed defence, ``make_attacker("mix(rs:0.5,learned:a.zip:0.5)",
+    victim)`` a pool of attackers.
+
+    Episode ``e`` (its seed ``s`` for this role) plays member ``j`` with probability ``weights[j]``, drawn
+    from ``np.random.default_rng([s, MIX_STREAM])``: the same seed always gives the same member, whatever
+    the other rows of the batch are. Every member acts on the whole batch (each keeps its per-row state and
+    RNG for every row) and the mixture returns, row by row, the output of the row's own member. A row
+    therefore plays exactly as its member would play it alone; the price is that every member computes
+    every row.
+    """
+
+    def __init__(self, members: Sequence[Any], weights: Sequence[float], name: str = "") -> None:
+        super().__init__()
+        w = np.asarray(weights, dtype=np.float64)
+        if len(members) == 0 or w.shape != (len(members),) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+            raise ConfigError(
+                f"Mixture needs one non-negative weight per member with a positive sum, got {len(members)} "
+                f"members and weights {list(weights)}"
+            )
+        roles = sorted({getattr(m, "role", "") for m in members})
+        if len(roles) != 1 or roles[0] not in ROLES:
+            raise ConfigError(f"a Mixture's members must all play one role of {', '.join(ROLES)}, got roles {roles}")
+        self.role = roles[0]
+        self.members = list(members)
+        self.weights = w / w.sum()
+        self.name = name or mixture_spec({getattr(m, "name", str(i)): x for i, (m, x) in enumerate(zip(members, self.weights))})
+        self.chosen = np.zeros(0, dtype=np.int64)  # each row's member (its index), set by reset
+        self._observers = [m for m in self.members if type(m).observe is not BaseAgent.observe]
+
+    def setup(self, spec: ArenaSpec) -> None:
+        super().setup(spec)
+        for m in self.members:
+            m.setup(spec)
+
+    def reset(self, seeds: Sequence[int] | int) -> None:
+        super().reset(seeds)
+        rows = [int(seeds)] if isinstance(seeds, (int, np.integer)) else [int(s) for s in seeds]
+        cdf = np.cumsum(self.weights)
+        draws = [np.random.default_rng([s & (2**63 - 1), MIX_STREAM]).random() for s in rows]
+        self.chosen = np.minimum(np.searchsorted(cdf, draws, side="right"), len(self.members) - 1)
+        for m in self.members:
+            m.reset(seeds)
+
+    def observe(self, info: dict[str, Any]) -> None:
+        for m in self._observers:
+            m.observe(info)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if len(self.chosen) != obs.shape[0]:
+            raise RuntimeError(
+                f"Mixture was reset for {len(self.chosen)} rows but got a batch of {obs.shape[0]}; "
+                "call reset(seeds) with one seed per row"
+            )
+        outs = [np.asarray(m.act(obs), dtype=np.float64) for m in self.members]
+        out = outs[0].copy()
+        for j in range(1, len(outs)):
+            rows = self.chosen == j
+            out[rows] = outs[j][rows]
+        return out

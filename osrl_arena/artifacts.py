@@ -3,6 +3,7 @@ atomic write of an artifact with its card."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import platform
 from importlib import metadata
@@ -42,6 +43,15 @@ def version_differences(carded: Any) -> list[str]:
 
 #: The largest artifact file read (whole, to hash it): shipped weights are a few MB.
 MAX_ARTIFACT_BYTES = 1 << 30
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """The sha256 of a file's bytes, read in chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def read_artifact_bytes(path: Path, what: str = "artifact", cap: int | None = None) -> bytes:

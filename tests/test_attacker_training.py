@@ -100,7 +100,7 @@ def test_shipped_attacker_loads_acts_and_plays(shipped: tuple[Path, Path, str]) 
 
 def test_history_stack_matches_the_role_view(tmp_path: Path) -> None:
     """With history 2, the shipped attacker stacks its inputs as supersuit does in the role view."""
-    from osrl_arena.attacks.training import AttackerTrainConfig, make_attacker_env, resolve_config
+    from osrl_arena.attacks.training import RoleTrainConfig, make_role_env, resolve_config
 
     run, pol = tmp_path / "run", tmp_path / "pol"
     tiny = [*TINY, "--history", "2", "--timesteps", "64", "--eval-every", "1000"]
@@ -108,8 +108,8 @@ def test_history_stack_matches_the_role_view(tmp_path: Path) -> None:
                  "--policies", str(pol)]) == 0
     attacker = make_attacker(f"learned:{pol / 'attacker-h2.zip'}", load_victim(VICTIM))
     assert attacker.history == 2
-    cfg = resolve_config(AttackerTrainConfig(**json.loads((run / "config.json").read_text())))
-    env = make_attacker_env(cfg, monitor=False)
+    cfg = resolve_config(RoleTrainConfig(**json.loads((run / "config.json").read_text())))
+    env = make_role_env(cfg, monitor=False)
     attacker.setup(env.unwrapped.arena.spec)
     attacker.reset([0])
     obs, _ = env.reset(seed=3)
@@ -190,14 +190,14 @@ def _carded(card_path: Path):
     """``(card, zip, victim, training config)`` of a shipped attacker; its and its victim's sha256 as carded."""
     import hashlib
 
-    from osrl_arena.attacks.training import AttackerTrainConfig
+    from osrl_arena.attacks.training import RoleTrainConfig
 
     card = json.loads(card_path.read_text())
     zip_path = card_path.with_suffix(".zip")
     assert hashlib.sha256(zip_path.read_bytes()).hexdigest() == card["sha256"]
     victim = load_victim(card["victim"])
     assert victim.sha256 == card["victim_sha256"]
-    return card, zip_path, victim, AttackerTrainConfig(**card["hyperparameters"])
+    return card, zip_path, victim, RoleTrainConfig(**card["hyperparameters"])
 
 
 @pytest.mark.parametrize("card_path", PSRO, ids=[p.stem for p in PSRO])

@@ -11,7 +11,7 @@ As every attacker here, its output is zero where the schedule does not allow att
 ``x + eps * a`` inside the eps-ball and the bounds (:func:`osrl_arena.attacks.common.finalize`).
 
 A zip without a card needs ``algo=...`` (or ``trust=True``), as for victims. A card that names a ``task``
-must say ``role: "attacker"`` (as :func:`osrl_arena.attacks.training.ship_attacker` writes it): otherwise
+must say ``role: "attacker"`` (as :func:`osrl_arena.attacks.training.ship_role` writes it): otherwise
 the loader checks the policy's shapes against the task's own spaces (N, M), which an attacker policy
 (N + 3, N) does not have; :meth:`LearnedAttacker.setup` checks them against the arena.
 
@@ -29,12 +29,13 @@ direction in the victim's action space that PA-AD's gradient actor turns into th
 from __future__ import annotations
 
 import os
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from osrl_arena.agents import ArenaSpec, BaseAgent
 from osrl_arena.attacks.common import ball_box, finalize, split_attacker_obs
+from osrl_arena.env.role import PolicyAgent, card_history, check_role_policy
 from osrl_arena.errors import ArtifactError, ConfigError
 
 
@@ -47,9 +48,7 @@ def load_policy(path: str | os.PathLike[str], trust: bool = False, algo: str | N
     from osrl_arena.victims.sb3 import load_victim
 
     policy = load_victim(path, task=None, trust=trust, algo=algo)
-    history = policy.card.get("history", 1)
-    if not isinstance(history, int) or history < 1:
-        raise ArtifactError(f"{policy.path}: the card's history must be an integer >= 1, got {history!r}")
+    history = card_history(policy)
     method = policy.card.get("method", "rl")
     if method not in METHODS:
         raise ArtifactError(f"{policy.path}: the card's method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -59,48 +58,9 @@ def load_policy(path: str | os.PathLike[str], trust: bool = False, algo: str | N
 def check_policy(policy: Any, history: int, method: str, spec: ArenaSpec) -> None:
     """Raise :class:`ArtifactError` unless ``policy`` maps ``history`` stacked attacker observations of ``spec``
     to ``[-1, 1]^N`` (``rl``) or ``[-1, 1]^M`` (``paad``)."""
-    k = history
-    out, what = (spec.obs_dim, "perturbations") if method == "rl" else (spec.act_dim, "directions in the victim's action space")
-    if (policy.obs_dim, policy.act_dim) != (k * spec.attacker_obs_dim, out):
-        stacked = f" x {k} stacked steps" if k > 1 else ""
-        raise ArtifactError(
-            f"{policy.path}: a{' PA-AD' if method == 'paad' else 'n'} attacker for {spec.task} maps observations "
-            f"({k * spec.attacker_obs_dim},) = [x_t ({spec.obs_dim}), t/T, budget left, allowed]{stacked} to {what} "
-            f"({out},), but this policy maps ({policy.obs_dim},) to ({policy.act_dim},); train it on the arena's "
-            f"attacker role view of {spec.task}"
-        )
-    if not (np.allclose(policy.act_low, -1.0) and np.allclose(policy.act_high, 1.0)):
-        raise ArtifactError(
-            f"{policy.path}: an attacker's actions live in [-1, 1], but this policy's action bounds are "
-            f"[{policy.act_low}, {policy.act_high}]; train it on the arena's attacker role view"
-        )
-
-
-class History:
-    """The last ``k`` attacker observations per row, oldest first (supersuit's ``frame_stack_v1`` layout)."""
-
-    def __init__(self, k: int) -> None:
-        self.k = k
-        self._stack: np.ndarray | None = None
-
-    def reset(self) -> None:
-        self._stack = None  # a fresh stack of zeros at the episode's first push
-
-    def push(self, obs: np.ndarray) -> np.ndarray:
-        obs = np.asarray(obs, dtype=np.float64)
-        if self.k == 1:
-            return obs
-        n, d = obs.shape
-        if self._stack is None:
-            self._stack = np.zeros((n, self.k * d))
-        elif self._stack.shape[0] != n:
-            raise RuntimeError(
-                f"a learned attacker stacks {self.k} steps per row: it was reset for {self._stack.shape[0]} rows "
-                f"but got {n}; call reset(seeds) with one seed per row"
-            )
-        self._stack[:, :-d] = self._stack[:, d:]
-        self._stack[:, -d:] = obs
-        return self._stack
+    out = (spec.obs_dim, "perturbations") if method == "rl" else (spec.act_dim, "directions in the victim's action space")
+    check_role_policy(policy, "a PA-AD attacker" if method == "paad" else "an attacker", "attacker", history, spec.task,
+                      (spec.attacker_obs_dim, f"x_t ({spec.obs_dim}), t/T, budget left, allowed"), out)
 
 
 def load_learned(path: str | os.PathLike[str], victim: Any = None, trust: bool = False, algo: str | None = None) -> BaseAgent:
@@ -117,26 +77,14 @@ def load_learned(path: str | os.PathLike[str], victim: Any = None, trust: bool =
     return LearnedAttacker(policy, history)
 
 
-class LearnedAttacker(BaseAgent):
+class LearnedAttacker(PolicyAgent):
     """A trained attacker policy that outputs the perturbation (load it with :func:`load_learned`)."""
 
     role = "attacker"
 
-    def __init__(self, policy: Any, history: int = 1) -> None:
-        super().__init__()
-        self.policy = policy
-        self.path = policy.path
-        self.name = f"learned:{policy.name}"
-        self.history = history
-        self._frames = History(history)
-
     def setup(self, spec: ArenaSpec) -> None:
         check_policy(self.policy, self.history, "rl", spec)
         super().setup(spec)
-
-    def reset(self, seeds: Sequence[int] | int) -> None:
-        super().reset(seeds)
-        self._frames.reset()
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         spec = self._spec()
@@ -147,6 +95,3 @@ class LearnedAttacker(BaseAgent):
         a[~allowed] = 0.0
         lo, hi = ball_box(np.nan_to_num(x), spec)
         return finalize(np.clip(a, lo, hi), x, spec)
-
-    def __repr__(self) -> str:
-        return f"LearnedAttacker({str(self.path)!r}, sha256={self.policy.sha256[:12]}...)"

@@ -35,10 +35,10 @@ from gymnasium import spaces
 
 from osrl_arena.agents import ArenaSpec
 from osrl_arena.attacks.common import AscentResult, Objective
-from osrl_arena.attacks.learned import History, check_policy
+from osrl_arena.attacks.learned import check_policy
 from osrl_arena.attacks.pgd import PGD
 from osrl_arena.env.arena import as_action, shape_check
-from osrl_arena.env.role import RoleEnv
+from osrl_arena.env.role import History, RoleEnv
 from osrl_arena.env.threat import check_finite
 from osrl_arena.errors import ArenaError, ConfigError
 

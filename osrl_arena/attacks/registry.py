@@ -26,6 +26,8 @@ name                   attacker                                               ne
 ``learned:<path>``     :class:`~osrl_arena.attacks.learned.LearnedAttacker`   an SB3 zip (``algo=`` or a
                        (outputs the perturbation), or, when the card's        card); PA-AD: the victim
                        ``method`` is ``paad``, :class:`~.paad.PAAD`
+``mix(A:w,B:w,...)``   :class:`osrl_arena.agents.Mixture`: a pool, one        what its members need
+                       member per episode, drawn by weight
 =====================  =====================================================  ===========================
 
 Attack modules are imported when an attacker is made (Gymnasium's lazy entry points), so importing this
@@ -39,6 +41,7 @@ import importlib
 from functools import lru_cache
 from typing import Any
 
+from osrl_arena.agents import Mixture, is_mixture, parse_mixture
 from osrl_arena.errors import ConfigError
 
 # name -> (entry point, fixed keyword arguments, needs a victim)
@@ -63,7 +66,7 @@ _WRAP_IN_BOUNDS = ("uniform", "gaussian")
 #: Attackers made with the match's shield (white-box on the defence).
 NEEDS_SHIELD = ("shield-aware", "drift-aware")
 
-ATTACKER_NAMES: tuple[str, ...] = (*_REGISTRY, "learned:<path>")
+ATTACKER_NAMES: tuple[str, ...] = (*_REGISTRY, "learned:<path>", "mix(NAME:WEIGHT,...)")
 
 
 def _load(entry_point: str) -> Any:
@@ -78,6 +81,12 @@ def make_attacker(name: str, victim: Any = None, **kw: Any) -> Any:
         ConfigError (a ValueError): unknown name (with the closest names), missing victim or shield,
             unknown or fixed keyword argument.
     """
+    if is_mixture(name):
+        if set(kw) - {"shield"}:
+            raise ConfigError(f"an attacker mixture takes only shield= (for its shield-aware members), got {sorted(kw)}")
+        members = parse_mixture(name)
+        return Mixture([make_attacker(n, victim, **(kw if n in NEEDS_SHIELD else {})) for n, _ in members],
+                       [w for _, w in members], name=name.strip())
     if name.startswith("learned:"):
         path = name[len("learned:") :]
         if not path:
@@ -130,15 +139,29 @@ def _clean_states(victim: Any, task: str, max_episode_steps: int) -> Any:
     )
 
 
+def needs_shield(attacker_name: str) -> bool:
+    """Is the attacker (or a member of the pool) white-box on the defence, made with the match's shield?"""
+    if is_mixture(attacker_name):
+        return any(n in NEEDS_SHIELD for n, _ in parse_mixture(attacker_name))
+    return attacker_name in NEEDS_SHIELD
+
+
 def make_opponents(attacker_name: str, shield_name: str, victim: Any, victim_name: str, spec: Any) -> tuple[Any, Any]:
     """The ``(attacker, shield)`` of a match, set up for the arena ``spec``: the shield-aware and drift-aware
     attackers get the shield they adapt to, and a timed attacker is calibrated on clean states of the victim."""
     from osrl_arena.shields.presets import make_shield
 
     shield = make_shield(shield_name, victim_name)
-    attacker = make_attacker(attacker_name, victim, **({"shield": shield} if attacker_name in NEEDS_SHIELD else {}))
+    attacker = make_attacker(attacker_name, victim, **({"shield": shield} if needs_shield(attacker_name) else {}))
     for agent in (shield, attacker):
         agent.setup(spec)
-    if callable(getattr(attacker, "calibrate", None)) and getattr(attacker, "threshold", 0) is None:
-        attacker.calibrate(_clean_states(victim, spec.task, spec.max_episode_steps), seed=TIMED_CALIBRATION_SEED)
+    calibrate_timed(attacker, victim, spec)
     return attacker, shield
+
+
+def calibrate_timed(attacker: Any, victim: Any, spec: Any) -> None:
+    """Calibrate a strategically-timed attacker (or the timed members of a pool) on clean states of ``victim``,
+    unless it has a threshold already; the same fixed states wherever a match is played."""
+    for member in attacker.members if isinstance(attacker, Mixture) else [attacker]:
+        if callable(getattr(member, "calibrate", None)) and getattr(member, "threshold", 0) is None:
+            member.calibrate(_clean_states(victim, spec.task, spec.max_episode_steps), seed=TIMED_CALIBRATION_SEED)

@@ -1,4 +1,4 @@
-"""Training learned attackers (ATLA / SA-RL style): PPO in the arena's attacker role view, resumable.
+"""Training learned attackers (ATLA / SA-RL style) and learned shields: PPO in a role view, resumable.
 
 Zhang et al. (2021), "Robust RL on State Observations with Learned Optimal Adversary", show that the
 strongest observation attack on a fixed policy is itself an RL policy: an MDP whose state is the true
@@ -11,13 +11,20 @@ With ``method="paad"`` PPO learns PA-AD's director instead (Sun et al. 2022): in
 PA-AD's gradient actor turns it into the perturbation; the card says ``method: "paad"``, so
 ``make_attacker("learned:...", victim)`` plays it as :class:`~osrl_arena.attacks.paad.PAAD`.
 
+With ``role="shield"`` PPO learns a shield instead, in the shield role view against a fixed victim and a fixed
+attacker (a pool ``mix(A:w,...)`` plays one member per episode): its reward is the task reward, it never sees
+the truth, and its action is a correction of x~ (:mod:`osrl_arena.shields.learned`). The card says
+``role: "shield"``, so ``make_shield("learned:...", victim)`` plays it. This lives with the attacks because a
+shield's training needs its attackers. The best model of a shield run is the one with the highest periodic
+victim return; of an attacker run, the lowest.
+
 A run lives in one folder (the layout of :mod:`osrl_arena.victims.training`)::
 
-    RUN/config.json                 the AttackerTrainConfig (task and eps resolved)
+    RUN/config.json                 the RoleTrainConfig (task and eps resolved)
     RUN/checkpoint/state-STEPS.pt   PPO's policy, Adam state and counters: tensors only (not committed)
     RUN/checkpoint/meta.json        written last: format, timesteps, accumulated wall seconds, best evaluation
                                     so far and, with ``normalize``, the VecNormalize statistics (plain JSON)
-    RUN/best/model.zip              the model with the lowest periodic victim return so far (+ score.json)
+    RUN/best/model.zip              the model with the best periodic victim return so far (+ score.json)
     RUN/final.zip, RUN/final.json   the model at the end of training
     RUN/progress.csv                one line per evaluation: timesteps, wall s, mean and std victim return
     RUN/tb/                         TensorBoard logs
@@ -35,9 +42,10 @@ card (``obs_mean``, ``obs_var``, ...), which the safe loader applies, so the shi
 else. Rewards are then normalised too (that only shapes training). Without it (the default) nothing needs
 baking.
 
-:func:`ship_attacker` writes ``POLICIES/NAME.zip`` and its card ``NAME.json`` (``role: attacker``); the
-card's ``evaluation`` holds the victim's return under the shipped attacker, without attack and under
-uniform noise at the same eps, over the same seeded episodes.
+:func:`ship_role` writes ``POLICIES/NAME.zip`` and its card ``NAME.json`` (``role: attacker`` or ``shield``).
+An attacker card's ``evaluation`` holds the victim's return under the shipped attacker, without attack and
+under uniform noise at the same eps, over the same seeded episodes. A shield card's holds the victim's return
+behind the shipped shield and behind ``passthrough``, under the run's attacker and without attack.
 """
 
 from __future__ import annotations
@@ -58,23 +66,30 @@ import gymnasium as gym
 import numpy as np
 
 from osrl_arena.attacks.learned import METHODS
+from osrl_arena.attacks.registry import needs_shield
 from osrl_arena.env.tasks import get_task
 from osrl_arena.env.threat import SCHEDULES
 
 VEC_ENVS = ("subproc", "dummy")
+#: The roles a run may train, and the config fields a role's command does not take (the role itself, and what
+#: only the other role's runs use).
+TRAINED_ROLES = ("attacker", "shield")
+NOT_FOR_ROLE = {"attacker": ("role", "attacker"), "shield": ("role", "shield", "method", "paad_steps")}
 #: Units of eps a run may use (as a tournament block: raw, or the victim card's obs_scale).
 EPS_UNITS = ("raw", "scale")
-_CARD_FORMAT = "osrl_arena attacker card v1"
+_CARD_FORMAT = {"attacker": "osrl_arena attacker card v1", "shield": "osrl_arena shield card v1"}
 #: Seeds of the periodic evaluation episodes (kept apart from the shipping evaluation's 0, 1, ...).
 EVAL_SEED = 10_000
 
 
 @dataclass
-class AttackerTrainConfig:
-    """What an attacker training run needs; saved next to the run as ``config.json``."""
+class RoleTrainConfig:
+    """What a training run of an attacker or a shield needs; saved next to the run as ``config.json``."""
 
     victim: str = field(metadata={"help": "the fixed victim: a shipped name (policies/NAME.zip) or a path to its zip"})
+    role: str = field(default="attacker", metadata={"help": "the role trained: attacker or shield"})
     shield: str = field(default="passthrough", metadata={"help": "the fixed shield preset (osrl_arena.shields.presets), or a mixed defence \"mix(PRESET:WEIGHT,...)\" (one member per episode)"})
+    attacker: str = field(default="none", metadata={"help": "the fixed attacker of a shield run (osrl_arena.attacks.registry), or a pool \"mix(NAME:WEIGHT,...)\" (one member per episode)"})
     task: str | None = field(default=None, metadata={"help": "Gymnasium id (default: the victim card's task)"})
     eps: float | None = field(default=None, metadata={"help": "L-inf budget in eps_unit (default: the task's middle paper eps)"})
     eps_unit: str = field(default="raw", metadata={"help": "unit of eps: raw, or scale (SA_DDPG's per-feature units: the victim card's obs_scale)"})
@@ -105,6 +120,20 @@ class AttackerTrainConfig:
     torch_threads: int = field(default=1, metadata={"help": "torch threads per process"})
 
     def __post_init__(self) -> None:
+        if self.role not in TRAINED_ROLES:
+            raise ValueError(f"role must be one of {', '.join(TRAINED_ROLES)}, got {self.role!r}")
+        if self.role == "attacker" and self.attacker != "none":
+            raise ValueError(f"an attacker run trains the attacker, so it takes no fixed attacker (got {self.attacker!r})")
+        if self.role == "shield":
+            if self.shield != "passthrough":
+                raise ValueError(f"a shield run trains the shield, so it takes no fixed shield (got {self.shield!r})")
+            if self.method != "rl":
+                raise ValueError(f"method {self.method!r} is an attacker's; a shield run learns its corrections directly (rl)")
+            if needs_shield(self.attacker):
+                raise ValueError(
+                    f"a shield run's attacker {self.attacker!r} is white-box on a fixed shield, but here the shield is "
+                    "the policy being trained; use attackers that do not adapt to the shield (rs, sa-critic, learned:...)"
+                )
         if self.task is not None:
             get_task(self.task)
         if self.eps is not None and not self.eps > 0:
@@ -150,7 +179,7 @@ class AttackerTrainConfig:
 _FREE_FIELDS = ("timesteps", "checkpoint_every", "eval_every", "eval_episodes", "vec_env", "torch_threads")
 
 
-def resolve_config(cfg: AttackerTrainConfig) -> AttackerTrainConfig:
+def resolve_config(cfg: RoleTrainConfig) -> RoleTrainConfig:
     """``cfg`` with ``task`` (the victim card's) and ``eps`` (the task's middle paper eps) filled in.
 
     Raises:
@@ -171,25 +200,32 @@ def resolve_config(cfg: AttackerTrainConfig) -> AttackerTrainConfig:
     return resolved
 
 
-def _agents(cfg: AttackerTrainConfig) -> tuple[Any, Any]:
-    """A fresh victim and shield for one env (agents keep per-episode state: never share them)."""
+def _agents(cfg: RoleTrainConfig) -> tuple[Any, Any, Any]:
+    """A fresh victim, shield and attacker for one env (agents keep per-episode state: never share them).
+
+    The shield of a shield run is ``passthrough`` (the reference it is evaluated against)."""
+    from osrl_arena.attacks.registry import make_attacker
     from osrl_arena.shields.presets import make_shield
     from osrl_arena.victims.sb3 import load_victim
 
     victim = load_victim(cfg.victim, task=cfg.task)
-    return victim, make_shield(cfg.shield, victim.name)
+    return victim, make_shield(cfg.shield, victim.name), make_attacker(cfg.attacker, victim)
 
 
-def make_attacker_env(cfg: AttackerTrainConfig, monitor: bool = True) -> gym.Env:
-    """The attacker role view of ``cfg`` (task and eps resolved), with its own victim and shield."""
+def make_role_env(cfg: RoleTrainConfig, monitor: bool = True) -> gym.Env:
+    """The ``cfg.role`` view of ``cfg`` (task and eps resolved), with its own victim and shield or attacker."""
     import torch
 
+    from osrl_arena.attacks.registry import calibrate_timed
     from osrl_arena.env.role import RoleEnv, stack_history
 
     # Also runs in SubprocVecEnv workers: one torch thread each, as in the main process (osrl_arena.cli).
     torch.set_num_threads(cfg.torch_threads)
-    victim, shield = _agents(cfg)
-    env: gym.Env = RoleEnv(str(cfg.task), "attacker", {"victim": victim, "shield": shield}, **cfg.arena_kwargs(victim))
+    victim, shield, attacker = _agents(cfg)
+    others = {"victim": victim, "shield": shield} if cfg.role == "attacker" else {"victim": victim, "attacker": attacker}
+    env: gym.Env = RoleEnv(str(cfg.task), cfg.role, others, **cfg.arena_kwargs(victim))
+    if cfg.role == "shield":
+        calibrate_timed(attacker, victim, env.spec_)
     if cfg.method == "paad":
         from osrl_arena.attacks.paad import DirectorView
 
@@ -198,17 +234,17 @@ def make_attacker_env(cfg: AttackerTrainConfig, monitor: bool = True) -> gym.Env
     if monitor:
         from stable_baselines3.common.monitor import Monitor
 
-        env = Monitor(env)  # episode returns for TensorBoard's rollout/ep_rew_mean (= -victim return)
+        env = Monitor(env)  # episode returns for TensorBoard's rollout/ep_rew_mean (= ∓ victim return)
     return env
 
 
 def _env_from_dict(config: dict[str, Any]) -> gym.Env:
     # Top-level and fed a plain dict, so SubprocVecEnv's forkserver workers can unpickle it.
-    return make_attacker_env(AttackerTrainConfig(**config))
+    return make_role_env(RoleTrainConfig(**config))
 
 
-def make_vec_env(cfg: AttackerTrainConfig, n_envs: int | None = None, vec_env: str | None = None) -> Any:
-    """``n_envs`` attacker role views in SB3's SubprocVecEnv (one process each) or DummyVecEnv."""
+def make_vec_env(cfg: RoleTrainConfig, n_envs: int | None = None, vec_env: str | None = None) -> Any:
+    """``n_envs`` role views of ``cfg`` in SB3's SubprocVecEnv (one process each) or DummyVecEnv."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     n = cfg.n_envs if n_envs is None else n_envs
@@ -266,13 +302,15 @@ def _write_json(path: Path, value: Any) -> None:
 
 
 def evaluate_in_role_env(
-    model: Any, env: gym.Env, episodes: int, seed: int, norm: Mapping[str, Any] | None = None
+    model: Any, env: gym.Env, episodes: int, seed: int, norm: Mapping[str, Any] | None = None, role: str = "attacker"
 ) -> np.ndarray:
-    """Victim returns under ``model`` (deterministic) in an attacker role view, episode i seeded ``seed + i``.
+    """Victim returns under ``model`` (deterministic) in a ``role`` view, episode i seeded ``seed + i``.
 
     Returns:
-        float64 array of shape ``(episodes,)``: the task return (the attacker's reward is its negative).
+        float64 array of shape ``(episodes,)``: the task return (an attacker's reward is its negative, a
+        shield's the return itself).
     """
+    sign = -1.0 if role == "attacker" else 1.0
     returns = np.zeros(episodes)
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
@@ -280,13 +318,13 @@ def evaluate_in_role_env(
         while not done:
             action, _ = model.predict(_normalize(np.asarray(obs), norm), deterministic=True)
             obs, reward, terminated, truncated, _ = env.step(action)
-            returns[i] -= float(reward)
+            returns[i] += sign * float(reward)
             done = bool(terminated or truncated)
     return returns
 
 
 def victim_returns(
-    attacker: Any, victim: Any, shield: Any, cfg: AttackerTrainConfig, episodes: int, seed: int = 0
+    attacker: Any, victim: Any, shield: Any, cfg: RoleTrainConfig, episodes: int, seed: int = 0
 ) -> np.ndarray:
     """Victim returns of a match over ``episodes`` episodes seeded ``seed, seed + 1, ...`` (the tournament's
     batched engine, exactly :func:`osrl_arena.play_episode` per seed).
@@ -294,12 +332,15 @@ def victim_returns(
     Returns:
         float64 array of shape ``(episodes,)``.
     """
+    from osrl_arena.attacks.registry import calibrate_timed
     from osrl_arena.env.arena import ArenaEnv
     from osrl_arena.env.batch import play_batch
 
     arenas = [ArenaEnv(task=str(cfg.task), **cfg.arena_kwargs(victim)) for _ in range(episodes)]
     for env in arenas[1:]:
         env.spec = arenas[0].spec  # one spec object, so agents are set up once
+    attacker.setup(arenas[0].spec)
+    calibrate_timed(attacker, victim, arenas[0].spec)  # a timed attacker (or pool member), as make_opponents does
     records = play_batch(attacker, shield, victim, list(range(seed, seed + episodes)), arenas=arenas)
     for env in arenas:
         env.close()
@@ -309,11 +350,17 @@ def victim_returns(
 # ----------------------------------------------------------------------------------------- training
 
 
-def _tag(cfg: AttackerTrainConfig) -> str:
-    return f"[attacker {Path(cfg.victim).stem} {cfg.shield} eps={cfg.eps:g} rate={cfg.attack_rate:g}]"
+def _tag(cfg: RoleTrainConfig) -> str:
+    against = cfg.shield if cfg.role == "attacker" else cfg.attacker
+    return f"[{cfg.role} {Path(cfg.victim).stem} vs {against} eps={cfg.eps:g} rate={cfg.attack_rate:g}]"
 
 
-def _progress_callback(cfg: AttackerTrainConfig, run: Path, meta: dict[str, Any], norm_of: Callable[[], Any]) -> Any:
+def _better(cfg: RoleTrainConfig, mean: float, best: float) -> bool:
+    """Is ``mean`` a better periodic victim return than ``best`` for the role trained (lower for an attacker)?"""
+    return mean < best if cfg.role == "attacker" else mean > best
+
+
+def _progress_callback(cfg: RoleTrainConfig, run: Path, meta: dict[str, Any], norm_of: Callable[[], Any]) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
     class _Progress(BaseCallback):
@@ -323,7 +370,8 @@ def _progress_callback(cfg: AttackerTrainConfig, run: Path, meta: dict[str, Any]
             super().__init__()
             self.session_start = time.time()
             self.start_wall = float(meta.get("wall_s", 0.0))
-            self.best = float(meta["best"]) if meta.get("best") is not None else np.inf
+            worst = np.inf if cfg.role == "attacker" else -np.inf
+            self.best = float(meta["best"]) if meta.get("best") is not None else worst
             self.last_ck = self.last_eval = int(meta.get("timesteps", 0))
             self.session_steps0 = self.last_ck
             self.eval_env: gym.Env | None = None
@@ -348,13 +396,13 @@ def _progress_callback(cfg: AttackerTrainConfig, run: Path, meta: dict[str, Any]
             t = self.model.num_timesteps
             self.last_eval = t
             if self.eval_env is None:
-                self.eval_env = make_attacker_env(cfg, monitor=False)
-            returns = evaluate_in_role_env(self.model, self.eval_env, cfg.eval_episodes, EVAL_SEED, norm_of())
+                self.eval_env = make_role_env(cfg, monitor=False)
+            returns = evaluate_in_role_env(self.model, self.eval_env, cfg.eval_episodes, EVAL_SEED, norm_of(), cfg.role)
             mean, std = float(returns.mean()), float(returns.std())
             with open(run / "progress.csv", "a", newline="") as fh:
                 csv.writer(fh).writerow([t, round(self.wall(), 1), round(mean, 2), round(std, 2)])
             self.logger.record("eval/victim_return", mean)
-            improved = mean < self.best
+            improved = _better(cfg, mean, self.best)
             if improved:
                 self.best = mean
                 best = run / "best"
@@ -390,7 +438,7 @@ def _progress_callback(cfg: AttackerTrainConfig, run: Path, meta: dict[str, Any]
     return _Progress()
 
 
-def _ppo(cfg: AttackerTrainConfig, venv: Any, tb: str) -> Any:
+def _ppo(cfg: RoleTrainConfig, venv: Any, tb: str) -> Any:
     from stable_baselines3 import PPO
 
     return PPO(
@@ -412,7 +460,7 @@ def _ppo(cfg: AttackerTrainConfig, venv: Any, tb: str) -> Any:
     )
 
 
-def _check_same_run(run: Path, cfg: AttackerTrainConfig) -> None:
+def _check_same_run(run: Path, cfg: RoleTrainConfig) -> None:
     cfg_file = run / "config.json"
     if not cfg_file.exists():
         return
@@ -426,7 +474,7 @@ def _check_same_run(run: Path, cfg: AttackerTrainConfig) -> None:
         raise ValueError(f"{run} holds a run with another config ({shown}); use a new --run folder or delete it")
 
 
-def train_attacker(cfg: AttackerTrainConfig, run: Path) -> Path:
+def train_role(cfg: RoleTrainConfig, run: Path) -> Path:
     """Train (or resume) an attacker in folder ``run``; return the path of the final model."""
     import torch
     from stable_baselines3.common.vec_env import VecNormalize
@@ -483,10 +531,12 @@ def train_attacker(cfg: AttackerTrainConfig, run: Path) -> Path:
 
 
 def train_command(config: Mapping[str, Any], run_dir: str | Path) -> str:
-    """The ``osrl-arena train-attacker`` command line that (re)runs a run with ``config`` in ``run_dir``."""
-    parts = ["osrl-arena", "train-attacker", "--run", str(run_dir)]
+    """The ``osrl-arena train-attacker`` (or ``train-shield``) command line that (re)runs a run with ``config``
+    in ``run_dir``."""
+    role = config.get("role", "attacker")
+    parts = ["osrl-arena", f"train-{role}", "--run", str(run_dir)]
     for key, value in config.items():
-        if value is None or value is False:
+        if value is None or value is False or key in NOT_FOR_ROLE[role]:
             continue
         parts.append("--" + key.replace("_", "-"))
         if isinstance(value, list):
@@ -496,17 +546,29 @@ def train_command(config: Mapping[str, Any], run_dir: str | Path) -> str:
     return shlex.join(parts)
 
 
+def _attacker_sha256(name: str) -> str:
+    """The sha256 of a learned attacker's zip, or ``NAME=SHA;...`` over a pool's learned members (``''``: none)."""
+    from osrl_arena.agents import is_mixture, parse_mixture
+    from osrl_arena.artifacts import file_sha256
+
+    names = [n for n, _ in parse_mixture(name)] if is_mixture(name) else [name]
+    learned = [(n, file_sha256(n[len("learned:"):])) for n in names if n.startswith("learned:")]
+    if not is_mixture(name):
+        return learned[0][1] if learned else ""
+    return ";".join(f"{n}={sha}" for n, sha in learned)
+
+
 def _summary(returns: np.ndarray) -> dict[str, Any]:
     return {"mean": float(returns.mean()), "std": float(returns.std()), "returns": [float(r) for r in returns]}
 
 
-def _verify_with_sb3(zip_path: Path, attacker: Any, cfg: AttackerTrainConfig, norm: Mapping[str, Any] | None) -> None:
+def _verify_with_sb3(zip_path: Path, attacker: Any, cfg: RoleTrainConfig, norm: Mapping[str, Any] | None) -> None:
     """The rebuilt policy acts as SB3's own PPO policy holding the same weights, on the (normalised) attacker
     observations (:func:`osrl_arena.victims.sb3.sb3_reference`: nothing is unpickled)."""
     from osrl_arena.errors import ArtifactError
     from osrl_arena.victims.sb3 import read_artifact, sb3_reference
 
-    env = make_attacker_env(cfg, monitor=False)
+    env = make_role_env(cfg, monitor=False)
     card = attacker.policy.card
     model = sb3_reference("ppo", card["activation"], card["net_arch"], 0, read_artifact(Path(zip_path)).state, env)
     rng = np.random.default_rng(cfg.seed)
@@ -550,7 +612,7 @@ def _shipped_model(run: Path, which: str | None) -> tuple[str, Path, int, float,
     return which, model_zip, int(meta["timesteps"]), float(meta["wall_s"]), norm
 
 
-def ship_attacker(
+def ship_role(
     run: str | os.PathLike[str],
     name: str,
     *,
@@ -561,19 +623,22 @@ def ship_attacker(
     notes: str = "",
     verify_with_sb3: bool = True,
 ) -> Path:
-    """Ship a run's attacker as ``POLICIES/NAME.zip`` (slimmed SB3 zip) plus its card ``NAME.json``.
+    """Ship a run's attacker or shield as ``POLICIES/NAME.zip`` (slimmed SB3 zip) plus its card ``NAME.json``.
 
-    The card holds the victim's return over episodes seeded ``0 .. episodes-1`` under the shipped attacker
-    (loaded back through ``make_attacker('learned:...')``, as a tournament does), without attack, and
-    under uniform noise at the same eps, attack rate and schedule, against the run's shield.
+    An attacker's card holds the victim's return over episodes seeded ``0 .. episodes-1`` under the shipped
+    attacker (loaded back through ``make_attacker('learned:...')``, as a tournament does), without attack,
+    and under uniform noise at the same eps, attack rate and schedule, against the run's shield. A shield's
+    holds the victim's return behind the shipped shield (loaded back through ``make_shield('learned:...')``)
+    and behind ``passthrough``, each under the run's attacker and without attack, over the same episodes.
 
     Args:
-        run: a ``train-attacker`` run folder.
-        name: the attacker's name, ``[A-Za-z0-9][A-Za-z0-9._-]*``; ``attacker-<victim>-...`` by convention.
-        which: ``final`` (default, when the run has finished) or ``best`` (lowest periodic victim return).
+        run: a ``train-attacker`` or ``train-shield`` run folder.
+        name: the policy's name, ``[A-Za-z0-9][A-Za-z0-9._-]*``; ``attacker-<victim>-...`` or
+            ``shield-<victim>-...`` by convention.
+        which: ``final`` (default, when the run has finished) or ``best`` (best periodic victim return).
         episodes: evaluation episodes for the card.
         policies: destination folder (default :func:`osrl_arena.victims.sb3.policies_dir`).
-        overwrite: replace an attacker of the same name.
+        overwrite: replace a policy of the same name.
         notes: free text for the card.
         verify_with_sb3: check the rebuilt policy acts as SB3's own PPO policy holding the same weights.
 
@@ -583,36 +648,37 @@ def ship_attacker(
     from osrl_arena.agents import NoAttack
     from osrl_arena.attacks.registry import make_attacker
     from osrl_arena.errors import ArtifactError
+    from osrl_arena.shields.presets import make_shield, shield_sha256
     from osrl_arena.victims import sb3
 
     run = Path(run)
     cfg_file = run / "config.json"
     if not cfg_file.is_file():
-        raise FileNotFoundError(f"expected {cfg_file} (a run folder of train-attacker), but there is none")
+        raise FileNotFoundError(f"expected {cfg_file} (a run folder of train-attacker or train-shield), but there is none")
     if not sb3.NAME_RE.match(name):
         raise ValueError(f"name must match {sb3.NAME_RE.pattern} (e.g. attacker-ddpg-hopper), got {name!r}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     config = json.loads(cfg_file.read_text())
-    cfg = AttackerTrainConfig(**config)
+    cfg = RoleTrainConfig(**config)
     which, model_zip, timesteps, wall_s, norm = _shipped_model(run, which)
     folder = sb3.policies_dir() if policies is None else Path(policies)
     zip_out, card_out = folder / f"{name}.zip", folder / f"{name}.json"
     if not overwrite and (zip_out.exists() or card_out.exists()):
         raise ArtifactError(f"{name} is already shipped in {folder}; pick another name or pass overwrite")
 
-    victim, shield = _agents(cfg)
+    victim, shield, attacker = _agents(cfg)
     original = sb3.read_artifact(model_zip)
     slim = sb3.slim_zip(original)
     art = sb3.read_artifact(zip_out, slim)
     spaces = sb3.artifact_spaces(art)
     card: dict[str, Any] = {
-        "format": _CARD_FORMAT,
+        "format": _CARD_FORMAT[cfg.role],
         "name": name,
-        "role": "attacker",
+        "role": cfg.role,
         "task": cfg.task,
         "algo": "ppo",
-        "method": cfg.method,
+        **({"method": cfg.method} if cfg.role == "attacker" else {}),
         "history": cfg.history,
         "action_low": [-1.0] * spaces.act_shape[0],
         "action_high": [1.0] * spaces.act_shape[0],
@@ -620,15 +686,18 @@ def ship_attacker(
     if norm is not None:
         card.update({k: norm[k] for k in ("obs_mean", "obs_var", "clip_obs", "obs_epsilon")})
     built = sb3.build_policy(art, card, None, None)
-    dyn = getattr(shield, "dynamics", None)
+    # What the policy was trained against: an attacker's shield, a shield's attacker (with its files' hashes).
+    against = (
+        {"shield": getattr(shield, "name", cfg.shield), "shield_sha256": shield_sha256(shield)}
+        if cfg.role == "attacker" else {"attacker": cfg.attacker, "attacker_sha256": _attacker_sha256(cfg.attacker)}
+    )
     card.update(
         {
             "activation": built.activation,
             "net_arch": sb3.compact_arch(built.net_arch),
             "victim": victim.name,
             "victim_sha256": victim.sha256,
-            "shield": getattr(shield, "name", cfg.shield),
-            "shield_sha256": str(getattr(dyn, "sha256", "") or ""),
+            **against,
             **({"paad_steps": cfg.paad_steps} if cfg.method == "paad" else {}),
             "eps": cfg.eps,
             "eps_unit": cfg.eps_unit,
@@ -657,20 +726,28 @@ def ship_attacker(
         tmp_zip, tmp_card = Path(tmp) / f"{name}.zip", Path(tmp) / f"{name}.json"
         tmp_zip.write_bytes(slim)
         tmp_card.write_text(json.dumps(card, allow_nan=False))
-        attacker = make_attacker(f"learned:{tmp_zip}", victim)
-        if verify_with_sb3:
-            _verify_with_sb3(tmp_zip, attacker, cfg, norm)
-        learned = victim_returns(attacker, victim, shield, cfg, episodes)
-    clean = victim_returns(NoAttack(), victim, shield, cfg, episodes)
-    uniform = victim_returns(make_attacker("uniform"), victim, shield, cfg, episodes)
-    card["evaluation"] = {
-        "episodes": episodes,
-        "seeds": list(range(episodes)),
-        "learned": _summary(learned),
-        "clean": _summary(clean),
-        "uniform": _summary(uniform),
-        "beats_uniform": bool(learned.mean() < uniform.mean()),
-    }
+        if cfg.role == "attacker":
+            learned_agent = make_attacker(f"learned:{tmp_zip}", victim)
+            if verify_with_sb3:
+                _verify_with_sb3(tmp_zip, learned_agent, cfg, norm)
+            learned = victim_returns(learned_agent, victim, shield, cfg, episodes)
+        else:
+            learned_agent = make_shield(f"learned:{tmp_zip}", victim.name)
+            if verify_with_sb3:
+                _verify_with_sb3(tmp_zip, learned_agent, cfg, norm)
+            learned = victim_returns(attacker, victim, learned_agent, cfg, episodes)
+            learned_clean = victim_returns(NoAttack(), victim, make_shield(f"learned:{tmp_zip}", victim.name), cfg, episodes)
+    ev: dict[str, Any] = {"episodes": episodes, "seeds": list(range(episodes)), "learned": _summary(learned)}
+    if cfg.role == "attacker":
+        uniform = victim_returns(make_attacker("uniform"), victim, shield, cfg, episodes)
+        ev.update(clean=_summary(victim_returns(NoAttack(), victim, shield, cfg, episodes)), uniform=_summary(uniform),
+                  beats_uniform=bool(learned.mean() < uniform.mean()))
+    else:
+        passthrough = victim_returns(attacker, victim, shield, cfg, episodes)
+        ev.update(passthrough=_summary(passthrough), learned_clean=_summary(learned_clean),
+                  passthrough_clean=_summary(victim_returns(NoAttack(), victim, shield, cfg, episodes)),
+                  beats_passthrough=bool(learned.mean() > passthrough.mean()))
+    card["evaluation"] = ev
     text = json.dumps(card, indent=1, allow_nan=False) + "\n"
     from osrl_arena.artifacts import write_atomically
 
@@ -679,13 +756,13 @@ def ship_attacker(
 
 
 __all__ = [
-    "AttackerTrainConfig",
+    "RoleTrainConfig",
     "evaluate_in_role_env",
-    "make_attacker_env",
+    "make_role_env",
     "make_vec_env",
     "resolve_config",
-    "ship_attacker",
-    "train_attacker",
+    "ship_role",
+    "train_role",
     "train_command",
     "victim_returns",
 ]

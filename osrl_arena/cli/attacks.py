@@ -1,12 +1,16 @@
-"""Attacker subcommands of ``osrl-arena``: ``train-attacker`` and ``ship-attacker``.
+"""Subcommands of ``osrl-arena`` that train a role: ``train-attacker``, ``ship-attacker``, ``train-shield``,
+``ship-shield``.
 
 ::
 
     osrl-arena train-attacker --victim ddpg-invertedpendulum --eps 1.5 --timesteps 300000 \\
         --run runs/attackers/ddpg-invertedpendulum-eps1.5 --ship attacker-ddpg-invertedpendulum-eps1.5
     osrl-arena ship-attacker --run runs/attackers/ddpg-invertedpendulum-eps1.5 --name attacker-...
+    osrl-arena train-shield --victim ddpg-invertedpendulum --attacker "mix(rs:0.5,sa-critic:0.5)" \\
+        --run runs/shields/ddpg-invertedpendulum --ship shield-ddpg-invertedpendulum
 
-Re-running the same ``train-attacker`` command resumes the run (``--timesteps`` may grow). User errors
+Both train PPO in a role view (:mod:`osrl_arena.attacks.training`). Re-running the same command resumes the
+run (``--timesteps`` may grow). User errors
 (an unknown victim or shield preset, eps <= 0, a run folder holding another config) are one line on stderr
 and exit code 2. Heavy imports (stable-baselines3, gymnasium) happen inside the subcommands.
 """
@@ -23,16 +27,20 @@ _TYPES: dict[str, type] = {"str": str, "int": int, "float": float, "str | None":
                            "int | None": int}
 
 
-def add_train_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--run``, one option per field of ``AttackerTrainConfig``, and the shipping options.
+def add_train_arguments(parser: argparse.ArgumentParser, role: str = "attacker") -> None:
+    """Add ``--run``, one option per field of ``RoleTrainConfig`` that a ``role`` run takes, and the shipping
+    options.
 
     The run folder is stored as ``args.run_dir``: ``args.run`` is the dispatcher's subcommand function.
     """
-    from osrl_arena.attacks.training import AttackerTrainConfig
+    from osrl_arena.attacks.training import NOT_FOR_ROLE, RoleTrainConfig
 
+    parser.set_defaults(role=role)
     parser.add_argument("--run", dest="run_dir", metavar="RUN", type=Path, required=True,
                         help="run folder (checkpoints, TensorBoard logs, best model)")
-    for f in dataclasses.fields(AttackerTrainConfig):
+    for f in dataclasses.fields(RoleTrainConfig):
+        if f.name in NOT_FOR_ROLE[role]:
+            continue
         flag = "--" + f.name.replace("_", "-")
         text = f.metadata.get("help", "")
         if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
@@ -46,19 +54,19 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         else:
             kind = _TYPES.get(str(f.type))
             if kind is None:  # a new field of a type this builder does not know: say so rather than guess
-                raise TypeError(f"add_train_arguments: no option type for AttackerTrainConfig.{f.name}: {f.type}")
+                raise TypeError(f"add_train_arguments: no option type for RoleTrainConfig.{f.name}: {f.type}")
             parser.add_argument(flag, type=kind, default=default, help=f"{text} (default: {default})")
-    parser.add_argument("--ship", metavar="NAME", help="when training ends, ship the attacker as policies/NAME.zip")
+    parser.add_argument("--ship", metavar="NAME", help=f"when training ends, ship the {role} as policies/NAME.zip")
     _add_ship_options(parser)
 
 
 def _add_ship_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--which", choices=("best", "final"),
-                        help="ship final.zip (default once the run has finished) or best/model.zip (lowest periodic victim return)")
+                        help="ship final.zip (default once the run has finished) or best/model.zip (best periodic victim return)")
     parser.add_argument("--ship-episodes", type=int, default=20,
                         help="seeded episodes of the card's evaluation (default: 20)")
     parser.add_argument("--policies", type=Path, help="destination folder (default: $OSRL_ARENA_POLICIES or policies/)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an attacker of the same name")
+    parser.add_argument("--overwrite", action="store_true", help="replace a policy of the same name")
     parser.add_argument("--notes", default="", help="free text for the card")
 
 
@@ -73,57 +81,88 @@ def build_train_parser(description: str | None = None) -> argparse.ArgumentParse
 
 
 def _ship(args: argparse.Namespace, name: str) -> int:
-    from osrl_arena.attacks.training import ship_attacker
+    from osrl_arena.attacks.training import ship_role
 
-    card_path = ship_attacker(args.run_dir, name, which=args.which, episodes=args.ship_episodes,
-                              policies=args.policies, overwrite=args.overwrite, notes=args.notes)
+    config = Path(args.run_dir) / "config.json"
+    if config.is_file():
+        run_role = json.loads(config.read_text()).get("role", "attacker")
+        if run_role != args.role:
+            raise ValueError(f"{args.run_dir} holds a {run_role} run; ship it with `osrl-arena ship-{run_role}`")
+    card_path = ship_role(args.run_dir, name, which=args.which, episodes=args.ship_episodes,
+                          policies=args.policies, overwrite=args.overwrite, notes=args.notes)
     card = json.loads(card_path.read_text())
     ev = card["evaluation"]
+
+    def ret(key: str) -> str:
+        return f"{ev[key]['mean']:.1f} ± {ev[key]['std']:.1f}"
+
+    if card["role"] == "attacker":
+        against = f"shield {card['shield']}"
+        scores = f"learned {ret('learned')}, uniform {ret('uniform')}, clean {ret('clean')}"
+    else:
+        against = f"attacker {card['attacker']}"
+        scores = (f"behind the learned shield {ret('learned')} (clean {ret('learned_clean')}), behind passthrough "
+                  f"{ret('passthrough')} (clean {ret('passthrough_clean')})")
     print(
-        f"shipped {card['name']} ({card['task']}, victim {card['victim']}, shield {card['shield']}, "
+        f"shipped {card['name']} ({card['task']}, victim {card['victim']}, {against}, "
         f"eps {card['eps']:g}, rate {card['attack_rate']:g}, {card['timesteps']} steps): "
         f"{card_path.with_suffix('.zip')} ({card['zip_bytes'] / 1024:.0f} KiB); victim return over "
-        f"{ev['episodes']} episodes: learned {ev['learned']['mean']:.1f} ± {ev['learned']['std']:.1f}, "
-        f"uniform {ev['uniform']['mean']:.1f} ± {ev['uniform']['std']:.1f}, "
-        f"clean {ev['clean']['mean']:.1f} ± {ev['clean']['std']:.1f}; card {card_path}"
+        f"{ev['episodes']} episodes: {scores}; card {card_path}"
     )
     return 0
 
 
 def run_train(args: argparse.Namespace) -> int:
-    """Train or resume the attacker the parsed ``args`` describe; ship it with ``--ship``."""
-    from osrl_arena.attacks.training import AttackerTrainConfig, train_attacker
+    """Train or resume the attacker or shield the parsed ``args`` describe; ship it with ``--ship``."""
+    from osrl_arena.attacks.training import RoleTrainConfig, train_role
 
     if args.ship_episodes < 1:
         raise ValueError(f"--ship-episodes must be >= 1, got {args.ship_episodes}")
-    names = [f.name for f in dataclasses.fields(AttackerTrainConfig)]
-    cfg = AttackerTrainConfig(**{name: getattr(args, name) for name in names})
-    final = train_attacker(cfg, Path(args.run_dir))
+    names = [f.name for f in dataclasses.fields(RoleTrainConfig) if hasattr(args, f.name)]
+    cfg = RoleTrainConfig(**{name: getattr(args, name) for name in names})
+    final = train_role(cfg, Path(args.run_dir))
     print(f"done: {final}")
     return _ship(args, args.ship) if args.ship else 0
 
 
 def run_ship(args: argparse.Namespace) -> int:
-    """``ship-attacker``: slimmed zip + card (with its 20-episode evaluation) into the policies folder."""
+    """``ship-attacker`` / ``ship-shield``: slimmed zip + card (with its evaluation) into the policies folder."""
     return _ship(args, args.name)
 
 
-def register(subparsers: Any) -> None:
-    """Add ``train-attacker`` and ``ship-attacker`` to the ``osrl-arena`` command."""
-    train = subparsers.add_parser(
-        "train-attacker", help="train (or resume) a learned attacker with PPO against a fixed victim and shield",
-        description="Train a learned (ATLA / SA-RL style) attacker with PPO in the arena's attacker role view; "
-        "re-run the same command to resume.",
-    )
-    add_train_arguments(train)
-    train.set_defaults(run=run_train)
+#: Per trained role: (train help, train description, ship help, ship description, a name for --name's help).
+_COMMANDS = {
+    "attacker": (
+        "train (or resume) a learned attacker with PPO against a fixed victim and shield",
+        "Train a learned (ATLA / SA-RL style) attacker with PPO in the arena's attacker role view; re-run the same "
+        "command to resume.",
+        "copy a trained attacker into policies/ with its card",
+        "Slim a train-attacker run's model into policies/NAME.zip, evaluate it against the victim (learned vs clean "
+        "vs uniform noise, seeded episodes), write NAME.json.",
+        "attacker-ddpg-hopper-eps1",
+    ),
+    "shield": (
+        "train (or resume) a learned shield with PPO against a fixed victim and attacker (pool)",
+        "Train a shield with PPO in the arena's shield role view (it sees x~, never the truth; its action corrects "
+        "x~ within eps) against a fixed attacker or a pool mix(NAME:WEIGHT,...); re-run the same command to resume.",
+        "copy a trained shield into policies/ with its card",
+        "Slim a train-shield run's model into policies/NAME.zip, evaluate it in front of the victim (learned vs "
+        "passthrough, under the run's attacker and clean, seeded episodes), write NAME.json.",
+        "shield-ddpg-hopper",
+    ),
+}
 
-    ship = subparsers.add_parser(
-        "ship-attacker", help="copy a trained attacker into policies/ with its card",
-        description="Slim a train-attacker run's model into policies/NAME.zip, evaluate it against the victim "
-        "(learned vs clean vs uniform noise, seeded episodes), write NAME.json.",
-    )
-    ship.add_argument("--run", dest="run_dir", metavar="RUN", type=Path, required=True, help="a train-attacker run folder")
-    ship.add_argument("--name", required=True, help="attacker name, e.g. attacker-ddpg-hopper-eps1")
-    _add_ship_options(ship)
-    ship.set_defaults(run=run_ship)
+
+def register(subparsers: Any) -> None:
+    """Add ``train-attacker``, ``ship-attacker``, ``train-shield`` and ``ship-shield`` to ``osrl-arena``."""
+    for role, (train_help, train_text, ship_help, ship_text, example) in _COMMANDS.items():
+        train = subparsers.add_parser(f"train-{role}", help=train_help, description=train_text)
+        add_train_arguments(train, role)
+        train.set_defaults(run=run_train)
+
+        ship = subparsers.add_parser(f"ship-{role}", help=ship_help, description=ship_text)
+        ship.add_argument("--run", dest="run_dir", metavar="RUN", type=Path, required=True,
+                          help=f"a train-{role} run folder")
+        ship.add_argument("--name", required=True, help=f"{role} name, e.g. {example}")
+        _add_ship_options(ship)
+        ship.set_defaults(run=run_ship, role=role)

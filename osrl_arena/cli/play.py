@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--victim", required=True,
                         help="shipped victim name, SB3 zip path, or random-<task> / constant-<task>")
     parser.add_argument("--attacker", default="none", help=f"attacker name (default: none): {', '.join(ATTACKER_NAMES)}")
-    parser.add_argument("--shield", default="passthrough", help="shield preset, e.g. passthrough, osrl-paper (default: passthrough)")
+    parser.add_argument("--shield", default="passthrough", help="shield preset (e.g. passthrough, osrl-paper), learned:PATH.zip or mix(NAME:WEIGHT,...) (default: passthrough)")
     parser.add_argument("--eps", type=float, default=None, help="L-inf budget in --eps-unit units (default: the task's middle paper eps)")
     parser.add_argument("--eps-unit", choices=["raw", "scale"], default="raw",
                         help="raw, or scale: eps x the victim card's per-feature obs_scale (SA_DDPG's state_std; default: raw)")

@@ -10,7 +10,7 @@ and the attacker population growing. Each iteration ``k``:
 2. solve the zero-sum game on the mean returns (exact LP, :func:`osrl_arena.leaderboard.metrics.solve_zero_sum`):
    the game value and the shields' equilibrium mixture ``sigma_k``;
 3. train a best response: a PPO attacker (``train-attacker``'s harness, checkpointed) against the mixed
-   defence ``mix(sigma_k)`` (:class:`osrl_arena.shields.mixture.MixtureShield`: each training episode meets one
+   defence ``mix(sigma_k)`` (:class:`osrl_arena.agents.Mixture`: each training episode meets one
    shield, drawn by weight);
 4. ship it, with its card, into ``RUN/attackers/`` and add it to the population.
 
@@ -38,7 +38,7 @@ Config (TOML)::
     attack_rate = 1.0                                # optional
     max_episode_steps = 1000                         # optional
     ship_episodes = 20                               # optional: each card's evaluation
-    [train]                                          # AttackerTrainConfig fields for every best response
+    [train]                                          # RoleTrainConfig fields for every best response
     timesteps = 100000
     method = "paad"                                  # optional: PA-AD directors as best responses
 """
@@ -62,13 +62,13 @@ _TOP = {
     "episodes": int, "iterations": int, "seed": int, "attack_rate": (int, float), "max_episode_steps": int,
     "ship_episodes": int, "train": dict,
 }
-#: AttackerTrainConfig fields the loop sets itself (the rest may come from [train]).
+#: RoleTrainConfig fields the loop sets itself (the rest may come from [train]).
 _SET_BY_LOOP = ("victim", "shield", "task", "eps", "eps_unit", "attack_rate", "max_episode_steps", "seed")
 
 
 def load_config(path: str | Path) -> dict[str, Any]:
     """Read and check a PSRO config; returns it with defaults filled in."""
-    from osrl_arena.attacks.training import AttackerTrainConfig
+    from osrl_arena.attacks.training import RoleTrainConfig
 
     p = Path(path)
     if not p.is_file():
@@ -95,7 +95,7 @@ def load_config(path: str | Path) -> dict[str, Any]:
     for key in ("episodes", "iterations", "ship_episodes"):
         if cfg[key] < (0 if key == "iterations" else 1):
             raise ConfigError(f"{p}: {key}: expected an integer >= {0 if key == 'iterations' else 1}, got {cfg[key]}")
-    known = {f.name for f in dataclasses.fields(AttackerTrainConfig)}
+    known = {f.name for f in dataclasses.fields(RoleTrainConfig)}
     for key in cfg["train"]:
         if key not in known or key in _SET_BY_LOOP:
             allowed = sorted(known - set(_SET_BY_LOOP))
@@ -103,7 +103,7 @@ def load_config(path: str | Path) -> dict[str, Any]:
     if not cfg["eps"] > 0:
         raise ConfigError(f"{p}: eps: expected a number > 0, got {cfg['eps']}")
     try:  # the [train] values, checked now rather than after the first tournament
-        AttackerTrainConfig(victim=cfg["victim"], eps_unit=cfg["eps_unit"], **cfg["train"])
+        RoleTrainConfig(victim=cfg["victim"], eps_unit=cfg["eps_unit"], **cfg["train"])
     except (TypeError, ValueError) as err:
         raise ConfigError(f"{p}: [train] or eps_unit: {err}") from err
     return cfg
@@ -141,7 +141,7 @@ def games_of(rows: Any, cfg: dict[str, Any], best_responses: list[str]) -> list[
     ``best_response``, the ``defence`` it was trained against (the mixture of iteration ``k``), its mean return
     against that mixture (``br_vs_mixture``) and ``gain`` = value - br_vs_mixture."""
     from osrl_arena.leaderboard.metrics import solve_zero_sum
-    from osrl_arena.shields.mixture import mixture_spec
+    from osrl_arena.agents import mixture_spec
 
     games: list[dict[str, Any]] = []
     for k in range(len(best_responses) + 1):
@@ -175,7 +175,7 @@ def best_response_name(cfg: dict[str, Any], k: int) -> str:
 def run_psro(cfg: dict[str, Any], run: Path, workers: int | None = None, progress: bool = True,
              log: Any = print) -> list[dict[str, Any]]:
     """Run (or resume) the loop of ``cfg`` in folder ``run``; returns the records of ``RUN/games.json``."""
-    from osrl_arena.attacks.training import AttackerTrainConfig, ship_attacker, train_attacker
+    from osrl_arena.attacks.training import RoleTrainConfig, ship_role, train_role
     from osrl_arena.leaderboard.io import load_episodes
     from osrl_arena.tournament.runner import run_tournament
 
@@ -216,8 +216,8 @@ def run_psro(cfg: dict[str, Any], run: Path, workers: int | None = None, progres
             if "net_arch" in fields:
                 fields["net_arch"] = list(fields["net_arch"])
             log(f"[psro {cfg['name']}] iteration {k}: training best response {name} against {defence}")
-            train_attacker(AttackerTrainConfig(**fields), run / f"br{k}")
-            ship_attacker(run / f"br{k}", name, episodes=cfg["ship_episodes"], policies=shipped, overwrite=True,
+            train_role(RoleTrainConfig(**fields), run / f"br{k}")
+            ship_role(run / f"br{k}", name, episodes=cfg["ship_episodes"], policies=shipped, overwrite=True,
                           notes=f"PSRO iteration {k} of {cfg['name']}: a best response to {defence}")
         best_responses.append(f"learned:{zip_path}")
     return games

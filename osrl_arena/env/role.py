@@ -20,17 +20,17 @@ limit stays truncation. ``history=k`` stacks the last k observations with supers
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from osrl_arena.agents import ROLES, NoAttack, Passthrough
+from osrl_arena.agents import ROLES, BaseAgent, NoAttack, Passthrough
 from osrl_arena.env.arena import ArenaEnv, as_action, positive_int, shape_check
 from osrl_arena.env.threat import check_finite
 from osrl_arena.env.play import Layout, _overrides_observe, role_seeds
-from osrl_arena.errors import ArenaError
+from osrl_arena.errors import ArenaError, ArtifactError
 
 
 class RoleEnv(gym.Env):
@@ -107,8 +107,7 @@ class RoleEnv(gym.Env):
             spec = arena.spec
             act = shape_check("shield", act, spec.obs_dim)
             check_finite("shield", act, allow_inf=True)
-            xt = spec.perturbed_obs(arena.observe("shield"))
-            act = np.minimum(np.maximum(xt + spec.eps * np.clip(act, -1.0, 1.0), spec.low), spec.high)
+            act = spec.corrected_obs(arena.observe("shield"), act)
         arena.step(act)
         reward = 0.0
         if self.role == "victim":
@@ -154,3 +153,82 @@ def stack_history(env: gym.Env, history: int) -> gym.Env:
             supersuit.frame_stack_v1(env, history), np.copy, observation_space=None
         )
     return env
+
+
+class History:
+    """The last ``k`` observations per row, oldest first, zeros before the first: what :func:`stack_history`
+    gives a role view, kept by an agent that plays a role with a policy trained on it (learned attackers, shields)."""
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+        self._stack: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._stack = None  # a fresh stack of zeros at the episode's first push
+
+    def push(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float64)
+        if self.k == 1:
+            return obs
+        n, d = obs.shape
+        if self._stack is None:
+            self._stack = np.zeros((n, self.k * d))
+        elif self._stack.shape[0] != n:
+            raise RuntimeError(
+                f"a learned agent stacks {self.k} steps per row: it was reset for {self._stack.shape[0]} rows "
+                f"but got {n}; call reset(seeds) with one seed per row"
+            )
+        self._stack[:, :-d] = self._stack[:, d:]
+        self._stack[:, -d:] = obs
+        return self._stack
+
+
+def card_history(policy: Any) -> int:
+    """The ``history: k`` of a learned policy's card (default 1): how many role observations it stacks."""
+    history = policy.card.get("history", 1)
+    if not isinstance(history, int) or isinstance(history, bool) or history < 1:
+        raise ArtifactError(f"{policy.path}: the card's history must be an integer >= 1, got {history!r}")
+    return history
+
+
+def check_role_policy(policy: Any, label: str, role: str, history: int, task: str, obs: tuple[int, str],
+                      out: tuple[int, str]) -> None:
+    """Raise :class:`ArtifactError` unless ``policy`` (a loaded SB3 policy with ``obs_dim``, ``act_dim`` and
+    action bounds) maps ``history`` stacked observations of the ``role`` view to actions in ``[-1, 1]``.
+
+    ``obs`` and ``out`` are ``(size, what)`` of one observation and of an action, ``label`` names the agent
+    in the message (``"a learned shield"``)."""
+    k, (n_in, inputs), (n_out, outputs) = history, obs, out
+    if (policy.obs_dim, policy.act_dim) != (k * n_in, n_out):
+        stacked = f" x {k} stacked steps" if k > 1 else ""
+        raise ArtifactError(
+            f"{policy.path}: {label} for {task} maps observations ({k * n_in},) = [{inputs}]{stacked} to {outputs} "
+            f"({n_out},), but this policy maps ({policy.obs_dim},) to ({policy.act_dim},); train it on the arena's "
+            f"{role} role view of {task}"
+        )
+    if not (np.allclose(policy.act_low, -1.0) and np.allclose(policy.act_high, 1.0)):
+        raise ArtifactError(
+            f"{policy.path}: {label}'s actions live in [-1, 1], but this policy's action bounds are "
+            f"[{policy.act_low}, {policy.act_high}]; train it on the arena's {role} role view"
+        )
+
+
+class PolicyAgent(BaseAgent):
+    """Base of an agent that plays a role with a policy trained in that role's view (a learned attacker or
+    shield): the policy (a safely loaded SB3 policy), and the stack of its last ``history`` inputs per row."""
+
+    def __init__(self, policy: Any, history: int = 1) -> None:
+        super().__init__()
+        self.policy = policy
+        self.path = policy.path
+        self.sha256 = policy.sha256
+        self.name = f"learned:{policy.name}"
+        self.history = history
+        self._frames = History(history)
+
+    def reset(self, seeds: Sequence[int] | int) -> None:
+        super().reset(seeds)
+        self._frames.reset()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({str(self.path)!r}, sha256={self.sha256[:12]}...)"

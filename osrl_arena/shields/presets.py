@@ -48,10 +48,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from osrl_arena.agents import BaseAgent, Passthrough
+from osrl_arena.agents import BaseAgent, Mixture, Passthrough, is_mixture, parse_mixture
 from osrl_arena.dynamics.artifact import artifact_stem, load_dynamics, policies_dir
 from osrl_arena.dynamics.models import KINDS
 from osrl_arena.errors import ArtifactError, ConfigError
+from osrl_arena.shields import learned
 from osrl_arena.shields.drift import DriftShield, drift_calibration_key
 from osrl_arena.shields.osrl import FIRST_STEP, NORMS, REPLACE, OSRLShield
 
@@ -166,15 +167,19 @@ def make_shield(preset_name: str, victim_name: str, *, directory: str | Path | N
     ``policies/``). A calibrated beta is read from the model's card (``calibration`` field, written by
     ``train-dynamics``).
 
-    ``"mix(PRESET:WEIGHT,...)"`` builds a :class:`~osrl_arena.shields.mixture.MixtureShield` of presets: each
-    episode is shielded by one of them, drawn by weight.
+    ``"mix(PRESET:WEIGHT,...)"`` builds a :class:`~osrl_arena.agents.Mixture` of shields: each episode is
+    shielded by one of them, drawn by weight. ``"learned:PATH.zip"`` loads a
+    :class:`~osrl_arena.shields.learned.LearnedShield` (trained with ``osrl-arena train-shield``).
     """
-    if preset_name.strip().startswith("mix("):
-        from osrl_arena.shields.mixture import MixtureShield, parse_mixture
-
+    if is_mixture(preset_name):
         members = parse_mixture(preset_name)
-        return MixtureShield([make_shield(n, victim_name, directory=directory) for n, _ in members],
-                             [w for _, w in members], name=preset_name.strip())
+        return Mixture([make_shield(n, victim_name, directory=directory) for n, _ in members],
+                       [w for _, w in members], name=preset_name.strip())
+    if preset_name.startswith(learned.PREFIX):
+        path = preset_name[len(learned.PREFIX):]
+        if not path:
+            raise ConfigError(f"a learned shield needs a path: '{learned.PREFIX}path/to/shield.zip'")
+        return learned.load_learned_shield(path)
     preset = get_preset(preset_name)
     if preset.defence == "passthrough":
         shield: BaseAgent = Passthrough()
@@ -200,6 +205,25 @@ def make_shield(preset_name: str, victim_name: str, *, directory: str | Path | N
         target_fpr=preset.target_fpr, task=card.get("task"), name=preset.id,
     )
     return shield
+
+
+def shield_sha256(shield: Any) -> str:
+    """What identifies a shield's files: its dynamics model's sha256, a learned shield's zip's, ``''`` for
+    passthrough, and for a mixture ``NAME=SHA;...`` over its members (``NAME=`` where a member has none)."""
+    if isinstance(shield, Mixture):
+        return ";".join(f"{getattr(m, 'name', '')}={shield_sha256(m)}" for m in shield.members)
+    dyn = getattr(shield, "dynamics", None)
+    return str(getattr(dyn, "sha256", "") or getattr(shield, "sha256", "") or "")
+
+
+def shield_id(name: str) -> str:
+    """A shield name's id in result rows: a preset's versioned id (``osrl-paper`` -> ``osrl-paper-v2``), and
+    mixtures and learned shields as named."""
+    if is_mixture(name):
+        return "mix(" + ",".join(f"{shield_id(n)}:{w:g}" for n, w in parse_mixture(name)) + ")"
+    if name.startswith(learned.PREFIX):
+        return name
+    return get_preset(name).id
 
 
 def _drift_shield(preset: ShieldPreset, victim_name: str, stem: Path, model: Any, card: dict) -> DriftShield:

@@ -176,8 +176,13 @@ def _check_victim(field: str, name: str, task: str, eps_unit: str = "raw") -> No
 
 
 def _check_attacker(field: str, name: str, task: str) -> None:
+    from osrl_arena.agents import is_mixture, parse_mixture
     from osrl_arena.attacks.registry import ATTACKER_NAMES
 
+    if is_mixture(name):
+        for member, _ in parse_mixture(name):
+            _check_attacker(f"{field} (member {member!r})", member, task)
+        return
     if name.startswith("learned:"):
         path = Path(name[len("learned:") :])
         if not path.is_file():
@@ -208,13 +213,19 @@ def _check_learned(field: str, path: str, task: str) -> None:
         raise ConfigError(f"{field}: {err}") from err
 
 
-def _check_shield(field: str, preset: str, victim: str) -> None:
-    from osrl_arena.shields.presets import get_preset, make_shield
+def _check_shield(field: str, preset: str, victim: str, task: str) -> None:
+    from osrl_arena.shields.presets import make_shield
 
     try:
-        p = get_preset(preset)
-        if p.defence != "passthrough":
-            make_shield(preset, victim)  # loads (and checks) the dynamics artifact
+        shield = make_shield(preset, victim)  # loads (and checks) the dynamics model or the learned policy
+        if "learned:" in preset:  # a learned shield, or a mixture with one
+            from osrl_arena.env.arena import ArenaEnv
+
+            arena = ArenaEnv(task=task, eps=0.0)
+            try:
+                shield.setup(arena.spec)  # its shapes against the task
+            finally:
+                arena.close()
     except (ArenaError, FileNotFoundError) as err:
         raise ConfigError(f"{field}: {err}") from err
 
@@ -301,7 +312,7 @@ def parse(data: dict[str, Any], source: str = "", check_artifacts: bool = True) 
             for i, (v, s) in enumerate(pairs):
                 field = f"{where}.defenders[{i}]" if "defenders" in block else f"{where}.victims"
                 _check_victim(field, v, task, eps_unit)
-                _check_shield(field.replace("victims", "shields") + f" ({v}, {s})", s, v)
+                _check_shield(field.replace("victims", "shields") + f" ({v}, {s})", s, v, task)
         for v, s in pairs:
             for e in eps_levels:
                 for a in attackers:

@@ -7,7 +7,6 @@ transaction. The rows depend only on the config and seeds, never on the backend 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -20,6 +19,7 @@ import uuid
 from functools import lru_cache
 from typing import Any, Callable
 
+from osrl_arena.artifacts import file_sha256
 from osrl_arena.env.arena import ArenaEnv
 from osrl_arena.errors import ArenaError
 from osrl_arena.tournament.config import Cell, Tournament
@@ -44,30 +44,20 @@ def _victim(name: str) -> Any:
     return load_victim(name)
 
 
-def _file_sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 @lru_cache(maxsize=64)
 def cell_identity(victim: str, attacker: str, shield: str) -> dict[str, str]:
-    """What a cell's rows record of its artifacts: the victim's sha256, the shield's id and its dynamics
-    model's sha256, and the attacker's id (a learned attacker's with its file's sha256)."""
-    from osrl_arena.shields.presets import get_preset, make_shield
+    """What a cell's rows record of its artifacts: the victim's sha256, the shield's id and the sha256 of its
+    files (:func:`~osrl_arena.shields.presets.shield_sha256`), and the attacker's id (a learned attacker's with
+    its file's sha256)."""
+    from osrl_arena.shields.presets import make_shield, shield_id, shield_sha256
 
-    built = make_shield(shield, victim)
-    dyn = getattr(built, "dynamics", None)
-    shield_sha = getattr(dyn, "sha256", "") or getattr(built, "sha256", "") or ""
     attacker_id = attacker
     if attacker.startswith("learned:"):
-        attacker_id = f"{attacker}@{_file_sha256(attacker[len('learned:'):])[:16]}"
+        attacker_id = f"{attacker}@{file_sha256(attacker[len('learned:'):])[:16]}"
     return {
         "victim_sha256": str(getattr(_victim(victim), "sha256", "")),
-        "shield_id": get_preset(shield).id,
-        "shield_sha256": str(shield_sha),
+        "shield_id": shield_id(shield),
+        "shield_sha256": shield_sha256(make_shield(shield, victim)),
         "attacker_id": attacker_id,
     }
 

@@ -133,7 +133,7 @@ MAX_READ_BYTES = 512 * _MiB  # all the entries read from one zip together
 MAX_ZIP_FILE_BYTES = 1024 * _MiB  # the zip file itself (it is read whole, to hash it)
 MAX_ZIP_ENTRIES = 10_000  # zipfile parses every entry's header up front; SB3 writes about 7
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
-"""What a shipped artifact's name must match (victims here, attackers in ``ship_attacker``)."""
+"""What a shipped artifact's name must match (victims here, attackers in ``ship_role``)."""
 _CARD_FORMAT = "osrl_arena victim card v1"
 
 
