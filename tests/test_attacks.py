@@ -133,7 +133,7 @@ def run(agent, spec: ArenaSpec, x: np.ndarray, allowed=True, steps: int = 1) -> 
     return a
 
 
-NAMES = [n for n in ATTACKER_NAMES if not n.startswith("learned")]
+NAMES = [n for n in ATTACKER_NAMES if not n.startswith(("learned", "mix("))]  # the two patterns: a file, a pool
 GRADIENT = ["fgsm-critic", "fgsm-action", "pgd-critic", "pgd-action", "timed-value", "timed-action", "shield-aware"]
 
 

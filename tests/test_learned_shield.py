@@ -232,3 +232,53 @@ def test_every_shipped_shield(card_path: Path) -> None:
     calibrate_timed(attacker, victim, arena.spec)
     rec = play_episode(attacker, shield, victim, seed=0, env=arena)
     assert math.isclose(rec.return_, card["evaluation"]["learned"]["returns"][0], rel_tol=1e-6)
+
+
+# ------------------------------------------------------------------- its own shield-aware attacker
+
+
+def test_shield_aware_on_a_learned_shield_optimises_through_the_shields_exact_input(
+        shipped: tuple[Path, Path, str]) -> None:
+    """The attacker rebuilds the shield's stacked input from the infos alone; with its x~ filled in, that is
+    what the shield's policy receives, and the objective's view of the victim's input is the shield's output."""
+    import torch
+
+    from osrl_arena.attacks.through_shield import ThroughShield
+
+    _, card_path, _ = shipped
+    victim = load_victim(VICTIM)
+    shield = make_shield(f"learned:{card_path.with_suffix('.zip')}", VICTIM)
+    attacker = make_attacker("shield-aware", victim, shield=shield)
+    assert isinstance(attacker, ThroughShield) and attacker.name == "shield-aware"
+    seen: list[np.ndarray] = []
+    act = shield.policy.act
+    shield.policy.act = lambda x: (seen.append(np.array(x)), act(x))[1]
+    contexts: list[np.ndarray] = []
+    attacker_act = attacker.act
+    attacker.act = lambda obs: (attacker_act(obs), contexts.append(attacker._context.copy()))[0]
+    rec = play_episode(attacker, shield, victim, seed=4, record_trajectory=True, **KW)
+    assert rec.length > 3 and len(seen) == len(contexts) == rec.length
+    slot = slice(10, 14)  # history 2 of D = 10: the current frame's x~
+    for t, (ctx, inp) in enumerate(zip(contexts, seen)):
+        filled = ctx.copy()
+        filled[:, slot] = rec.trajectory["perturbed_obs"][t]
+        np.testing.assert_array_equal(filled, inp)
+    # The objective's shielded view is the shield's own output for that input (float32 arithmetic).
+    obj = attacker._objective()
+    obj.context = torch.as_tensor(contexts[2], dtype=torch.float32)
+    xt = torch.as_tensor(rec.trajectory["perturbed_obs"][2][None], dtype=torch.float32)
+    np.testing.assert_allclose(obj.perceived(xt, None).numpy()[0], rec.trajectory["shielded_obs"][2], atol=1e-5)
+
+
+def test_shield_aware_on_a_learned_shield_plays_batched_as_alone(shipped: tuple[Path, Path, str]) -> None:
+    _, card_path, _ = shipped
+    victim = load_victim(VICTIM)
+    name = f"learned:{card_path.with_suffix('.zip')}"
+
+    def pair():
+        shield = make_shield(name, VICTIM)
+        return make_attacker("shield-aware", victim, shield=shield), shield
+
+    batched = play_batch(*pair(), victim, [0, 1, 2], **KW)
+    for seed, rec in zip([0, 1, 2], batched):
+        assert play_episode(*pair(), victim, seed=seed, **KW).return_ == rec.return_

@@ -265,7 +265,7 @@ class Objective:
         if grad:
             xt.requires_grad_(True)
         with torch.enable_grad() if grad else torch.no_grad():
-            act = blocked(self.actor, xt, row_ids=row_ids)
+            act = blocked(self.actor, self.perceived(xt, row_ids), row_ids=row_ids)
             j = self.value(act, ref, row_ids)
             # autograd.grad, not backward(): leaves the victim's parameter .grad untouched. Rows are
             # independent, so the gradient of the sum is every row's own gradient.
@@ -276,6 +276,11 @@ class Objective:
             return values, None
         g_np = g.double().cpu().numpy() * self.eps
         return values, np.where(np.isnan(g_np), 0.0, g_np)
+
+    def perceived(self, xt: torch.Tensor, row_ids: np.ndarray | None) -> torch.Tensor:
+        """What the victim acts on when the arena shows it ``xt`` (R, N), differentiably: ``xt`` itself (a
+        subclass attacking through a shield maps it through the shield)."""
+        return xt
 
     def value(self, act: torch.Tensor, ref: torch.Tensor, row_ids: np.ndarray | None) -> torch.Tensor:
         """``J`` (R,) from the victim's actions ``act`` (R, M) at the perturbed states and :meth:`reference`."""

@@ -54,6 +54,18 @@ from osrl_arena.rows import blocked
 NORMS = ("linf", "l2")
 
 
+def make_shield_aware(victim: Any, shield: Any, **kw: Any) -> Any:
+    """The ``shield-aware`` attacker for ``shield``: :class:`ShieldAware` (inside an OSRL shield's beta-ball), or
+    against a learned shield :class:`~osrl_arena.attacks.through_shield.ThroughShield` (PGD through its policy)."""
+    from osrl_arena.shields.learned import LearnedShield
+
+    if isinstance(shield, LearnedShield):
+        from osrl_arena.attacks.through_shield import ThroughShield
+
+        return ThroughShield(victim, shield, **{k: v for k, v in kw.items() if k != "margin"})
+    return ShieldAware(victim, shield, **kw)
+
+
 class ShieldAware(GradientAttack):
     """``ShieldAware(victim, shield, objective="action", steps=10, step_size=None, margin=1e-5)``."""
 

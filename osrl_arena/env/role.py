@@ -166,6 +166,13 @@ class History:
     def reset(self) -> None:
         self._stack = None  # a fresh stack of zeros at the episode's first push
 
+    def previous(self, n: int, d: int) -> np.ndarray:
+        """The last ``k - 1`` observations (each of size ``d``) of the ``n`` rows, oldest first, zeros before the
+        first: what the next :meth:`push` keeps beside its new observation."""
+        if self._stack is None or self.k == 1:
+            return np.zeros((n, (self.k - 1) * d))
+        return self._stack[:, d:].copy()
+
     def push(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float64)
         if self.k == 1:
