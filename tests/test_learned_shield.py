@@ -250,6 +250,10 @@ def test_shield_aware_on_a_learned_shield_optimises_through_the_shields_exact_in
     shield = make_shield(f"learned:{card_path.with_suffix('.zip')}", VICTIM)
     attacker = make_attacker("shield-aware", victim, shield=shield)
     assert isinstance(attacker, ThroughShield) and attacker.name == "shield-aware"
+    drift = make_attacker("drift-aware", victim, shield=shield)  # no test to stay inside: the same attack
+    assert isinstance(drift, ThroughShield) and drift.name == "drift-aware"
+    with pytest.raises(ValueError, match=r"\['margin'\] apply only to an OSRL shield's tests"):
+        make_attacker("shield-aware", victim, shield=shield, margin=0.1)
     seen: list[np.ndarray] = []
     act = shield.policy.act
     shield.policy.act = lambda x: (seen.append(np.array(x)), act(x))[1]

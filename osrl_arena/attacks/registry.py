@@ -15,10 +15,10 @@ name                   attacker                                               ne
 ``timed-action``       :class:`~osrl_arena.attacks.timed.TimedAttack`,        victim; ``calibrate``
                        ``action``
 ``shield-aware``       :class:`~osrl_arena.attacks.shield_aware.ShieldAware`  victim, ``shield=``
-                       (against a learned shield: PGD through its policy,
-                       :class:`~.through_shield.ThroughShield`)
 ``drift-aware``        :class:`~osrl_arena.attacks.drift_aware.DriftAware`:   victim, ``shield=``
                        shield-aware inside every test of a DriftShield
+                       (both, against a learned shield: PGD through its
+                       policy, :class:`~.through_shield.ThroughShield`)
 ``sa-critic``          :class:`~osrl_arena.attacks.sa_ddpg.SAPGD`: SA_DDPG's  victim with a critic
                        critic attack (10-step PGD, small start, last iterate)
 ``mad``                SA_DDPG's maximal-action-difference attack             victim
@@ -57,8 +57,8 @@ _REGISTRY: dict[str, tuple[str, dict[str, Any], bool]] = {
     "pgd-action": ("osrl_arena.attacks.pgd:PGD", {"objective": "action"}, True),
     "timed-value": ("osrl_arena.attacks.timed:TimedAttack", {"criterion": "value_drop"}, True),
     "timed-action": ("osrl_arena.attacks.timed:TimedAttack", {"criterion": "action"}, True),
-    "shield-aware": ("osrl_arena.attacks.shield_aware:make_shield_aware", {}, True),
-    "drift-aware": ("osrl_arena.attacks.drift_aware:DriftAware", {}, True),
+    "shield-aware": ("osrl_arena.attacks.shield_aware:make_shield_aware", {"variant": "shield-aware"}, True),
+    "drift-aware": ("osrl_arena.attacks.shield_aware:make_shield_aware", {"variant": "drift-aware"}, True),
     "sa-critic": ("osrl_arena.attacks.sa_ddpg:SAPGD", {"variant": "sa-critic"}, True),
     "mad": ("osrl_arena.attacks.sa_ddpg:SAPGD", {"variant": "mad"}, True),
     "rs": ("osrl_arena.attacks.sa_ddpg:SAPGD", {"variant": "rs"}, True),

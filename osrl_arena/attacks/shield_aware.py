@@ -54,16 +54,31 @@ from osrl_arena.rows import blocked
 NORMS = ("linf", "l2")
 
 
-def make_shield_aware(victim: Any, shield: Any, **kw: Any) -> Any:
-    """The ``shield-aware`` attacker for ``shield``: :class:`ShieldAware` (inside an OSRL shield's beta-ball), or
-    against a learned shield :class:`~osrl_arena.attacks.through_shield.ThroughShield` (PGD through its policy)."""
+#: The adaptive attackers that stay inside a shield's tests, by registered name (their classes' modules).
+_BOX_ATTACKS = {"shield-aware": "osrl_arena.attacks.shield_aware:ShieldAware", "drift-aware": "osrl_arena.attacks.drift_aware:DriftAware"}
+
+
+def make_shield_aware(victim: Any, shield: Any, variant: str = "shield-aware", **kw: Any) -> Any:
+    """The adaptive attacker ``variant`` (``shield-aware`` or ``drift-aware``) for ``shield``: against an OSRL
+    shield :class:`ShieldAware` (inside its beta-ball) or :class:`~osrl_arena.attacks.drift_aware.DriftAware`
+    (inside every test of a drift shield); against a learned shield, which has no test to stay inside, both are
+    :class:`~osrl_arena.attacks.through_shield.ThroughShield` (PGD through its policy)."""
+    import importlib
+
     from osrl_arena.shields.learned import LearnedShield
 
     if isinstance(shield, LearnedShield):
         from osrl_arena.attacks.through_shield import ThroughShield
 
-        return ThroughShield(victim, shield, **{k: v for k, v in kw.items() if k != "margin"})
-    return ShieldAware(victim, shield, **kw)
+        box_only = sorted(set(kw) - {"objective", "steps", "step_size"})
+        if box_only:
+            raise ConfigError(f"{variant} against a learned shield is PGD through its policy: {box_only} apply only to "
+                              "an OSRL shield's tests")
+        attacker = ThroughShield(victim, shield, **kw)
+        attacker.name = variant
+        return attacker
+    module, _, cls = _BOX_ATTACKS[variant].partition(":")
+    return getattr(importlib.import_module(module), cls)(victim, shield, **kw)
 
 
 class ShieldAware(GradientAttack):

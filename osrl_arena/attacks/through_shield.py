@@ -11,8 +11,9 @@ is differentiable, so the attacker that knows it optimises through it: PGD on
 ``-Q(x, pi(shield(x~)))``), with everything the shield will see this step fixed but ``x~``. That context is
 what the arena shows the shield, rebuilt by the attacker from the infos it observes after each victim turn
 (``perturbed_obs``, ``shielded_obs``, ``victim_action``) and stacked as the shield stacks it, so it is the
-shield's exact input. ``make_attacker("shield-aware", victim, shield=learned)`` makes this attack; against an
-OSRL shield the same name is :class:`~osrl_arena.attacks.shield_aware.ShieldAware`.
+shield's exact input. ``make_attacker("shield-aware", victim, shield=learned)`` (and ``drift-aware``) makes
+this attack; against an OSRL shield the same names stay inside its tests
+(:func:`~osrl_arena.attacks.shield_aware.make_shield_aware`).
 
 Cost: PGD's ``steps + 1`` batched forward/backward passes, each through the shield's network and the
 victim's.
