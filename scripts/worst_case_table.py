@@ -50,13 +50,14 @@ def _text(c: tuple[float, float, float]) -> str:
     return f"{_fmt(c[0])} [{_fmt(c[1])}, {_fmt(c[2])}]"
 
 
+def policy_label(name: str) -> str:
+    """A learned attacker or shield by its shipped name (``learned:policies/NAME.zip`` -> ``NAME``); others as
+    they are."""
+    return Path(name[len("learned:"):]).stem if name.startswith("learned:") else name
+
+
 def defender_label(victim: str, shield: str) -> str:
-    return victim if shield == "passthrough" else f"{victim} + {shield}"
-
-
-def attacker_label(attacker: str) -> str:
-    """A learned attacker by its shipped name (``learned:policies/NAME.zip`` -> ``NAME``); others as they are."""
-    return Path(attacker[len("learned:"):]).stem if attacker.startswith("learned:") else attacker
+    return victim if shield == "passthrough" else f"{victim} + {policy_label(shield)}"
 
 
 def family(victim: str) -> str:
@@ -69,7 +70,7 @@ def task_section(df: pd.DataFrame) -> tuple[list[str], str, dict[str, bool]]:
     family + shield) whether its worst case beats every undefended victim's, CIs separated."""
     task, eps, unit = df["task"].iloc[0], float(df["eps"].iloc[0]), df["eps_unit"].iloc[0]
     df = df.assign(defender=[defender_label(v, s) for v, s in zip(df["victim"], df["shield"])],
-                   attacker=df["attacker"].map(attacker_label))
+                   attacker=df["attacker"].map(policy_label))
     defenders = list(dict.fromkeys(df["defender"]))
     attackers = ["none"] + sorted(a for a in df["attacker"].unique() if a != "none")
     cells = {(d, a): _cell(g["return"].to_numpy()) for (d, a), g in df.groupby(["defender", "attacker"])}
@@ -87,6 +88,11 @@ def task_section(df: pd.DataFrame) -> tuple[list[str], str, dict[str, bool]]:
         row = [_text(cells[(d, a)]) if (d, a) in cells else "—" for a in attackers]
         lines.append(f"| {d} | " + " | ".join(row) + f" | {_text(worst[d][1])} ({worst[d][0]}) | "
                      f"{'yes' if on_front[d] else ''} | {_alarms(df, d, worst[d][0])} |")
+    missing = [f"{d} vs {a}" for d in defenders for a in attackers[1:] if (d, a) not in cells]
+    if missing:
+        raise ArenaError(f"{task} (eps {eps:g}): the game needs every defender against every attacker; play the "
+                         f"missing cells ({', '.join(missing[:4])}{', ...' if len(missing) > 4 else ''}) or leave those "
+                         "stores out")
     payoff = pd.DataFrame({d: [cells[(d, a)][0] for a in attackers[1:]] for d in defenders}, index=attackers[1:])
     value, att_mix, def_mix = solve_zero_sum(payoff)
     mix = lambda s: ", ".join(f"{k} {v:.2f}" for k, v in s.items() if v > 0)  # noqa: E731
