@@ -1,4 +1,4 @@
-"""PPO training steps/s on the bare task against PPO in the attacker role view, side by side, in one run.
+"""PPO training steps/s on the bare task against PPO in a role view (attacker or shield), side by side, in one run.
 
     python benchmarks/bench_attacker_training.py --tasks InvertedPendulum-v5 Hopper-v5 --steps 8192 --repeats 2
 
@@ -15,6 +15,12 @@ against a drift shield, beside SA-RL (``rl``) and bare PPO::
 
     python benchmarks/bench_attacker_training.py --tasks Hopper-v5 --victim zhang2020-ddpg-hopper \
         --shield osrl-drift-projected --eps 0.075 --eps-unit scale --methods rl paad --paad-steps 3 --steps 4096
+
+``shield`` times a learned shield's training instead (the shield role view, against ``--attacker``, a pool
+``mix(...)`` or one attacker; ``--shield`` is then unused)::
+
+    python benchmarks/bench_attacker_training.py --tasks Hopper-v5 --victim zhang2020-ddpg-hopper --eps 0.075 \
+        --eps-unit scale --methods shield --attacker "mix(none:0.25,uniform:0.25,fgsm-critic:0.5)" --steps 4096
 
 Bare and role timings alternate, so drift in the machine's load hits both; each figure is the median over
 ``--repeats``.
@@ -90,7 +96,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eps-unit", choices=("raw", "scale"), default="raw")
     parser.add_argument("--victim", help="the victim (default: each task's shipped DDPG, or a stand-in)")
     parser.add_argument("--shield", default="passthrough", help="the fixed shield preset")
-    parser.add_argument("--methods", nargs="+", choices=("rl", "paad"), default=["rl"], help="attacker methods to time")
+    parser.add_argument("--methods", nargs="+", choices=("rl", "paad", "shield"), default=["rl"],
+                        help="what PPO learns: an attacker (rl: SA-RL, paad: a PA-AD director) or a shield")
+    parser.add_argument("--attacker", default="uniform", help="the fixed attacker (or pool) of the shield method")
     parser.add_argument("--paad-steps", type=int, default=10, help="PGD steps of PA-AD's actor")
     args = parser.parse_args(argv)
     torch.set_num_threads(int(os.environ.get("OSRL_ARENA_TORCH_THREADS", "1")))
@@ -101,10 +109,10 @@ def main(argv: list[str] | None = None) -> None:
             n_steps = max(64, args.steps // (2 * args.n_envs))  # two rollouts per timing
             from osrl_arena.attacks.training import resolve_config
 
-            cfgs = {m: resolve_config(RoleTrainConfig(
-                victim=victim, task=task, eps=args.eps, eps_unit=args.eps_unit, shield=args.shield, method=m,
-                paad_steps=args.paad_steps, n_envs=args.n_envs, vec_env=args.vec_env, n_steps=n_steps,
-                batch_size=min(256, n_steps * args.n_envs))) for m in args.methods}
+            common = dict(victim=victim, task=task, eps=args.eps, eps_unit=args.eps_unit, paad_steps=args.paad_steps,
+                          n_envs=args.n_envs, vec_env=args.vec_env, n_steps=n_steps, batch_size=min(256, n_steps * args.n_envs))
+            cfgs = {m: resolve_config(RoleTrainConfig(**common, role="shield", attacker=args.attacker) if m == "shield"
+                                      else RoleTrainConfig(**common, shield=args.shield, method=m)) for m in args.methods}
             bare: list[float] = []
             role: dict[str, list[float]] = {m: [] for m in cfgs}
             for _ in range(args.repeats):
@@ -114,12 +122,13 @@ def main(argv: list[str] | None = None) -> None:
             b = statistics.median(bare)
             for m, cfg in cfgs.items():
                 r = statistics.median(role[m])
-                rows.append((task, m, b, r, about, cfg.eps, cfg.eps_unit, cfg.shield))
+                against = f"attacker {cfg.attacker}" if cfg.role == "shield" else f"shield {cfg.shield}"
+                rows.append((task, m, b, r, about, cfg.eps, cfg.eps_unit, against))
     print(f"PPO training steps/s, n_envs={args.n_envs}, {args.vec_env} vec env, {args.steps} steps per timing, "
           f"median of {args.repeats} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
-    print(f"{'task':<22}{'method':>7}{'bare task':>12}{'attacker view':>15}{'bare/role':>11}  victim, shield (eps)")
-    for task, m, b, r, about, eps, unit, shield in rows:
-        print(f"{task:<22}{m:>7}{b:>12.0f}{r:>15.0f}{b / r:>10.2f}x  {about}, {shield} (eps {eps:g} {unit})")
+    print(f"{'task':<22}{'method':>7}{'bare task':>12}{'role view':>11}{'bare/role':>11}  victim, against (eps)")
+    for task, m, b, r, about, eps, unit, against in rows:
+        print(f"{task:<22}{m:>7}{b:>12.0f}{r:>11.0f}{b / r:>10.2f}x  {about}, {against} (eps {eps:g} {unit})")
 
 
 if __name__ == "__main__":

@@ -89,6 +89,19 @@ def attackers_section(cards: list[dict]) -> list[str]:
     return out
 
 
+def shields_section(cards: list[dict]) -> list[str]:
+    out = ["| shield | victim | trained against | eps | PPO steps | episodes | passthrough: clean | passthrough: attacked "
+           "| learned: clean | learned: attacked |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for c in cards:
+        if c.get("role") == "shield" and "evaluation" in c:
+            e = c["evaluation"]
+            cells = [_pm(e[k]) for k in ("passthrough_clean", "passthrough", "learned_clean", "learned")]
+            unit = "" if c.get("eps_unit", "raw") == "raw" else f" ({c['eps_unit']})"
+            out.append(f"| `{c['name']}` | `{c['victim']}` | {c['attacker']} | {c['eps']:g}{unit} | {c['timesteps']:,} | "
+                       f"{e['episodes']} | " + " | ".join(cells) + " |")
+    return out
+
+
 def render(rows_path: Path, folder: Path) -> str:
     cards = _cards(folder)
     lines = [
@@ -128,6 +141,15 @@ def render(rows_path: Path, folder: Path) -> str:
         "The small eps are chosen where noise barely hurts the victim, so that beating noise means something.",
         "",
         *attackers_section(cards),
+        "",
+        "## Learned shields",
+        "",
+        "PPO in the shield role view (it sees x~, never the truth, and corrects it within eps), against the attacker",
+        "or pool it was trained with (`mix(...)`: one member per episode); the victim's return over the seeded",
+        "episodes, mean ± std, behind `passthrough` and behind the learned shield, without attack and under that",
+        "attacker. How it holds against every other attacker: [shield_plus_robust.md](shield_plus_robust.md).",
+        "",
+        *shields_section(cards),
         "",
     ]
     return "\n".join(lines)

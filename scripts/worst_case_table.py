@@ -147,10 +147,10 @@ def goal_section(wins: dict[str, dict[str, bool]]) -> list[str]:
 
 def _alarms(df: pd.DataFrame, defender: str, attacker: str) -> str:
     """Clean false-alarm rate (alarm steps / steps) and, under ``attacker``, the detection rate (alarmed
-    attacked steps / attacked steps); a dash without a shield."""
-    if " + " not in defender:
-        return "—"
+    attacked steps / attacked steps); a dash without a shield or with a learned one (it has no detector)."""
     rows = df[df["defender"] == defender]
+    if " + " not in defender or str(rows["shield"].iloc[0]).startswith("learned:"):
+        return "—"
     clean, hit = rows[rows["attacker"] == "none"], rows[rows["attacker"] == attacker]
     rate = lambda num, den: f"{100.0 * num / den:.1f}%" if den > 0 else "—"  # noqa: E731
     return (f"{rate(clean['detections'].sum(), clean['length'].sum())} / "

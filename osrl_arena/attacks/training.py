@@ -475,7 +475,7 @@ def _check_same_run(run: Path, cfg: RoleTrainConfig) -> None:
 
 
 def train_role(cfg: RoleTrainConfig, run: Path) -> Path:
-    """Train (or resume) an attacker in folder ``run``; return the path of the final model."""
+    """Train (or resume) the attacker or shield of ``cfg`` in folder ``run``; return the path of the final model."""
     import torch
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -563,7 +563,7 @@ def _summary(returns: np.ndarray) -> dict[str, Any]:
 
 
 def _verify_with_sb3(zip_path: Path, attacker: Any, cfg: RoleTrainConfig, norm: Mapping[str, Any] | None) -> None:
-    """The rebuilt policy acts as SB3's own PPO policy holding the same weights, on the (normalised) attacker
+    """The rebuilt policy acts as SB3's own PPO policy holding the same weights, on the (normalised) role-view
     observations (:func:`osrl_arena.victims.sb3.sb3_reference`: nothing is unpickled)."""
     from osrl_arena.errors import ArtifactError
     from osrl_arena.victims.sb3 import read_artifact, sb3_reference
