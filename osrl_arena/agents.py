@@ -1,4 +1,5 @@
-"""The one interface of attackers, shields and victims, and the trivial built-in agents.
+"""The one interface of attackers, shields and victims, the trivial built-in agents, and :class:`Mixture` (a
+mixed strategy of one role: one member per episode, ``mix(NAME:WEIGHT,...)``).
 
 Agents live outside the environment (PettingZoo's convention). Every agent acts on a batch: observations
 of shape ``(n_envs, dim)`` in, actions of shape ``(n_envs, dim)`` out, so a tournament can step many

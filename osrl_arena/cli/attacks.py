@@ -6,7 +6,7 @@
     osrl-arena train-attacker --victim ddpg-invertedpendulum --eps 1.5 --timesteps 300000 \\
         --run runs/attackers/ddpg-invertedpendulum-eps1.5 --ship attacker-ddpg-invertedpendulum-eps1.5
     osrl-arena ship-attacker --run runs/attackers/ddpg-invertedpendulum-eps1.5 --name attacker-...
-    osrl-arena train-shield --victim ddpg-invertedpendulum --attacker "mix(rs:0.5,sa-critic:0.5)" \\
+    osrl-arena train-shield --victim ddpg-invertedpendulum --attacker "mix(uniform:0.5,fgsm-critic:0.5)" \\
         --run runs/shields/ddpg-invertedpendulum --ship shield-ddpg-invertedpendulum
 
 Both train PPO in a role view (:mod:`osrl_arena.attacks.training`). Re-running the same command resumes the
