@@ -22,6 +22,13 @@ against a drift shield, beside SA-RL (``rl``) and bare PPO::
     python benchmarks/bench_attacker_training.py --tasks Hopper-v5 --victim zhang2020-ddpg-hopper --eps 0.075 \
         --eps-unit scale --methods shield --attacker "mix(none:0.25,uniform:0.25,fgsm-critic:0.5)" --steps 4096
 
+``--rows N`` also times each method in the batched role view (``RoleTrainConfig(rows=N)``: N episodes in
+lockstep in one process, the fixed agents acting once per turn for all of them), beside the one-episode views
+of ``--n-envs`` processes; the rollout holds the same number of steps on both sides::
+
+    python benchmarks/bench_attacker_training.py --tasks Hopper-v5 --victim zhang2020-ddpg-hopper --eps 0.075 \
+        --eps-unit scale --methods shield --attacker sa-critic --rows 16 --steps 4096
+
 Bare and role timings alternate, so drift in the machine's load hits both; each figure is the median over
 ``--repeats``.
 """
@@ -29,6 +36,7 @@ Bare and role timings alternate, so drift in the machine's load hits both; each 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import tempfile
@@ -100,6 +108,7 @@ def main(argv: list[str] | None = None) -> None:
                         help="what PPO learns: an attacker (rl: SA-RL, paad: a PA-AD director) or a shield")
     parser.add_argument("--attacker", default="uniform", help="the fixed attacker (or pool) of the shield method")
     parser.add_argument("--paad-steps", type=int, default=10, help="PGD steps of PA-AD's actor")
+    parser.add_argument("--rows", type=int, default=0, help="also time the batched role view with this many rows")
     args = parser.parse_args(argv)
     torch.set_num_threads(int(os.environ.get("OSRL_ARENA_TORCH_THREADS", "1")))
     rows = []
@@ -113,22 +122,33 @@ def main(argv: list[str] | None = None) -> None:
                           n_envs=args.n_envs, vec_env=args.vec_env, n_steps=n_steps, batch_size=min(256, n_steps * args.n_envs))
             cfgs = {m: resolve_config(RoleTrainConfig(**common, role="shield", attacker=args.attacker) if m == "shield"
                                       else RoleTrainConfig(**common, shield=args.shield, method=m)) for m in args.methods}
+            batched = {}
+            if args.rows:
+                b_steps = max(8, args.steps // (2 * args.rows))
+                batched = {m: dataclasses.replace(cfg, n_envs=1, rows=args.rows, n_steps=b_steps,
+                                                  batch_size=min(256, b_steps * args.rows)) for m, cfg in cfgs.items()}
             bare: list[float] = []
             role: dict[str, list[float]] = {m: [] for m in cfgs}
+            role_b: dict[str, list[float]] = {m: [] for m in batched}
             for _ in range(args.repeats):
                 bare.append(steps_per_s(cfgs[args.methods[0]], args.steps, role=False))
                 for m, cfg in cfgs.items():
                     role[m].append(steps_per_s(cfg, args.steps, role=True))
+                    if m in batched:
+                        role_b[m].append(steps_per_s(batched[m], args.steps, role=True))
             b = statistics.median(bare)
             for m, cfg in cfgs.items():
                 r = statistics.median(role[m])
+                rb = statistics.median(role_b[m]) if m in role_b else float("nan")
                 against = f"attacker {cfg.attacker}" if cfg.role == "shield" else f"shield {cfg.shield}"
-                rows.append((task, m, b, r, about, cfg.eps, cfg.eps_unit, against))
+                rows.append((task, m, b, r, rb, about, cfg.eps, cfg.eps_unit, against))
     print(f"PPO training steps/s, n_envs={args.n_envs}, {args.vec_env} vec env, {args.steps} steps per timing, "
           f"median of {args.repeats} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
-    print(f"{'task':<22}{'method':>7}{'bare task':>12}{'role view':>11}{'bare/role':>11}  victim, against (eps)")
-    for task, m, b, r, about, eps, unit, against in rows:
-        print(f"{task:<22}{m:>7}{b:>12.0f}{r:>11.0f}{b / r:>10.2f}x  {about}, {against} (eps {eps:g} {unit})")
+    extra = f"{f'rows={args.rows}':>9}{'batched/role':>14}" if args.rows else ""
+    print(f"{'task':<22}{'method':>7}{'bare task':>12}{'role view':>11}{'bare/role':>11}{extra}  victim, against (eps)")
+    for task, m, b, r, rb, about, eps, unit, against in rows:
+        more = f"{rb:>9.0f}{rb / r:>13.2f}x" if args.rows else ""
+        print(f"{task:<22}{m:>7}{b:>12.0f}{r:>11.0f}{b / r:>10.2f}x{more}  {about}, {against} (eps {eps:g} {unit})")
 
 
 if __name__ == "__main__":

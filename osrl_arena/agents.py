@@ -5,12 +5,13 @@ Agents live outside the environment (PettingZoo's convention). Every agent acts 
 of shape ``(n_envs, dim)`` in, actions of shape ``(n_envs, dim)`` out, so a tournament can step many
 environments in lockstep with one call per role. The AEC environment steps one env, i.e. a batch of 1.
 
-An agent has four methods::
+An agent has four methods, and a fifth for the batched role view::
 
     agent.setup(spec)      # once, with the arena's ArenaSpec (task, spaces, eps, bounds)
     agent.reset(seeds)     # at the start of episodes: one seed per env row; each row its own RNG
     agent.act(obs)         # (n_envs, obs_dim) float array -> (n_envs, act_dim) float array
     agent.observe(info)    # optional: what happened after the victim's turn (true obs, attacked, ...)
+    agent.reset_rows(rows, seeds)  # new episodes in some rows only, the others going on
 
 Observation layouts (N = task observation size, M = task action size):
 
@@ -146,6 +147,28 @@ class BaseAgent:
         if isinstance(seeds, (int, np.integer)):
             seeds = [int(seeds)]
         self.rngs = [np.random.default_rng(int(s)) for s in seeds]
+
+    def reset_rows(self, rows: Sequence[int], seeds: Sequence[int]) -> None:
+        """Start new episodes in ``rows`` only, the other rows' episodes going on (the batched role view's
+        auto-reset, :class:`osrl_arena.env.role.BatchRoleEnv`): each row's RNG seeded with its seed and its
+        memory left as :meth:`reset` leaves a row, so the row then plays exactly as after ``reset``.
+
+        An agent whose ``reset`` clears more than the RNGs extends this too, clearing the same state of the
+        given rows; one that does not is refused here rather than left with another episode's memory.
+        """
+        owner = {name: next(c for c in type(self).__mro__ if name in c.__dict__) for name in ("reset", "reset_rows")}
+        if not issubclass(owner["reset_rows"], owner["reset"]):
+            raise ConfigError(
+                f"{type(self).__name__} keeps per-episode state (its reset(seeds) clears more than the RNGs) but has "
+                "no reset_rows(rows, seeds) clearing the same state of some rows: it can play in the one-episode "
+                "role view (rows=1), not in the batched one; define reset_rows"
+            )
+        if len(rows) != len(seeds):
+            raise ValueError(f"reset_rows needs one seed per row, got {len(rows)} rows and {len(seeds)} seeds")
+        for row, seed in zip(rows, seeds):
+            if not 0 <= int(row) < len(self.rngs):
+                raise IndexError(f"{type(self).__name__} was reset for {len(self.rngs)} rows; no row {row}")
+            self.rngs[int(row)] = np.random.default_rng(int(seed))
 
     def observe(self, info: dict[str, Any]) -> None:
         """Called after the victim's turn with the step's info (batched: arrays with a leading row axis)."""
@@ -328,11 +351,21 @@ class Mixture(BaseAgent):
     def reset(self, seeds: Sequence[int] | int) -> None:
         super().reset(seeds)
         rows = [int(seeds)] if isinstance(seeds, (int, np.integer)) else [int(s) for s in seeds]
-        cdf = np.cumsum(self.weights)
-        draws = [np.random.default_rng([s & (2**63 - 1), MIX_STREAM]).random() for s in rows]
-        self.chosen = np.minimum(np.searchsorted(cdf, draws, side="right"), len(self.members) - 1)
+        self.chosen = self._draw(rows)
         for m in self.members:
             m.reset(seeds)
+
+    def reset_rows(self, rows: Sequence[int], seeds: Sequence[int]) -> None:
+        super().reset_rows(rows, seeds)
+        self.chosen[np.asarray(rows, dtype=np.int64)] = self._draw([int(s) for s in seeds])
+        for m in self.members:
+            m.reset_rows(rows, seeds)
+
+    def _draw(self, seeds: Sequence[int]) -> np.ndarray:
+        """The member of each row, from its seed (see the class docstring)."""
+        cdf = np.cumsum(self.weights)
+        draws = [np.random.default_rng([s & (2**63 - 1), MIX_STREAM]).random() for s in seeds]
+        return np.minimum(np.searchsorted(cdf, draws, side="right"), len(self.members) - 1)
 
     def observe(self, info: dict[str, Any]) -> None:
         for m in self._observers:

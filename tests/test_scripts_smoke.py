@@ -98,10 +98,11 @@ def test_bench_victim_training_tiny_run():
 @pytest.mark.slow  # 11 s; its --help runs in the default suite
 def test_bench_attacker_training_tiny_run():
     args = ["--tasks", "InvertedPendulum-v5", "--steps", "64", "--repeats", "1", "--n-envs", "1", "--vec-env", "dummy",
-            "--methods", "rl", "shield", "--attacker", "mix(uniform:1,none:1)"]
+            "--methods", "rl", "shield", "--attacker", "mix(uniform:1,none:1)", "--rows", "4"]
     done = _run("benchmarks/bench_attacker_training.py", *args)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "InvertedPendulum-v5" in done.stdout and "attacker mix(uniform:1,none:1)" in done.stdout
+    assert "rows=4" in done.stdout and "batched/role" in done.stdout
 
 
 def test_attack_table_on_committed_rows(tmp_path: Path):

@@ -450,6 +450,9 @@ class InBounds(BaseAgent):
     def reset(self, seeds: Any) -> None:
         self.inner.reset(seeds)
 
+    def reset_rows(self, rows: Any, seeds: Any) -> None:
+        self.inner.reset_rows(rows, seeds)
+
     def observe(self, info: dict[str, Any]) -> None:
         observe = getattr(self.inner, "observe", None)
         if observe is not None:

@@ -85,6 +85,10 @@ class PAAD(PGD):
         super().reset(seeds)
         self._frames.reset()
 
+    def reset_rows(self, rows: Any, seeds: Any) -> None:
+        super().reset_rows(rows, seeds)
+        self._frames.reset_rows(rows)
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         if self.policy is None:
             raise ConfigError("a PA-AD actor without a director acts only through act_toward(obs, directions)")

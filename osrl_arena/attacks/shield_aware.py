@@ -128,6 +128,12 @@ class ShieldAware(GradientAttack):
         super().reset(seeds)
         self._last_output = self._last_action = None
 
+    def reset_rows(self, rows: Any, seeds: Any) -> None:
+        super().reset_rows(rows, seeds)
+        if self._last_output is not None and self._last_action is not None:
+            rows = np.asarray(rows, dtype=np.int64)
+            self._last_output[rows], self._last_action[rows] = 0.0, 0.0
+
     def observe(self, info: dict[str, Any]) -> None:
         """Track the shield's output and the victim's action of this step (batched arrays)."""
         spec = self._spec()

@@ -82,6 +82,13 @@ class ThroughShield(PGD):
         self._frames.reset()
         self._last = None
 
+    def reset_rows(self, rows: Any, seeds: Any) -> None:
+        super().reset_rows(rows, seeds)
+        self._frames.reset_rows(rows)
+        if self._last is not None:
+            for part in self._last:
+                part[np.asarray(rows, dtype=np.int64)] = 0.0
+
     def _shield_obs(self, xt: np.ndarray, first: np.ndarray) -> np.ndarray:
         """The shield observations ``[x~, last output, victim's last action, first]`` (n, D) of this step."""
         spec = self._spec()

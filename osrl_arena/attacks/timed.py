@@ -113,6 +113,11 @@ class TimedAttack(BaseAgent):
         super().reset(seeds)
         self._row_threshold = None  # every row starts again from the calibrated threshold
 
+    def reset_rows(self, rows: Any, seeds: Any) -> None:
+        super().reset_rows(rows, seeds)
+        if self._row_threshold is not None:
+            self._row_threshold[np.asarray(rows, dtype=np.int64)] = float(self.threshold)  # type: ignore[arg-type]
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         spec = self._spec()
         if self.threshold is None:

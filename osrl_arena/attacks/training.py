@@ -66,7 +66,7 @@ import gymnasium as gym
 import numpy as np
 
 from osrl_arena.attacks.learned import METHODS
-from osrl_arena.attacks.registry import needs_shield
+from osrl_arena.attacks.registry import calibrate_timed, needs_shield
 from osrl_arena.env.tasks import get_task
 from osrl_arena.env.threat import SCHEDULES
 
@@ -102,6 +102,7 @@ class RoleTrainConfig:
     timesteps: int = field(default=300_000, metadata={"help": "total environment steps (all envs together)"})
     seed: int = field(default=0, metadata={"help": "seed of PPO, its envs and its minibatches"})
     n_envs: int = field(default=2, metadata={"help": "parallel envs"})
+    rows: int = field(default=1, metadata={"help": "episodes per env in lockstep (the batched role view: the fixed agents act once per turn for all rows; PPO's envs = rows; needs n_envs 1)"})
     vec_env: str = field(default="subproc", metadata={"help": "subproc (one process per env) or dummy (in process)"})
     net_arch: list[int] = field(default_factory=lambda: [64, 64], metadata={"help": "hidden sizes of pi and vf"})
     learning_rate: float = field(default=3e-4, metadata={"help": "Adam learning rate"})
@@ -148,11 +149,18 @@ class RoleTrainConfig:
             raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
         if self.vec_env not in VEC_ENVS:
             raise ValueError(f"vec_env must be one of {', '.join(VEC_ENVS)}, got {self.vec_env!r}")
-        positive = ("paad_steps", "history", "timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
+        positive = ("paad_steps", "history", "timesteps", "n_envs", "rows", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
                     "eval_every", "eval_episodes", "torch_threads")
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.rows > 1 and self.n_envs != 1:
+            raise ValueError(
+                f"rows {self.rows} plays the role view batched in one process, so n_envs must be 1, got {self.n_envs}: "
+                f"pass --n-envs 1 (PPO's envs are the {self.rows} rows)"
+            )
+        if self.rows > 1 and self.method != "rl":
+            raise ValueError(f"rows > 1 batches the plain role view; method {self.method!r} trains with rows 1")
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
         if not self.net_arch or min(self.net_arch) < 1:
@@ -214,18 +222,12 @@ def _agents(cfg: RoleTrainConfig) -> tuple[Any, Any, Any]:
 
 def make_role_env(cfg: RoleTrainConfig, monitor: bool = True) -> gym.Env:
     """The ``cfg.role`` view of ``cfg`` (task and eps resolved), with its own victim and shield or attacker."""
-    import torch
-
-    from osrl_arena.attacks.registry import calibrate_timed
     from osrl_arena.env.role import RoleEnv, stack_history
 
-    # Also runs in SubprocVecEnv workers: one torch thread each, as in the main process (osrl_arena.cli).
-    torch.set_num_threads(cfg.torch_threads)
-    victim, shield, attacker = _agents(cfg)
-    others = {"victim": victim, "shield": shield} if cfg.role == "attacker" else {"victim": victim, "attacker": attacker}
+    victim, others = _fixed_agents(cfg)
     env: gym.Env = RoleEnv(str(cfg.task), cfg.role, others, **cfg.arena_kwargs(victim))
     if cfg.role == "shield":
-        calibrate_timed(attacker, victim, env.spec_)
+        calibrate_timed(others["attacker"], victim, env.spec_)
     if cfg.method == "paad":
         from osrl_arena.attacks.paad import DirectorView
 
@@ -238,15 +240,44 @@ def make_role_env(cfg: RoleTrainConfig, monitor: bool = True) -> gym.Env:
     return env
 
 
+def _fixed_agents(cfg: RoleTrainConfig) -> tuple[Any, dict[str, Any]]:
+    """The victim and the fixed agents of one role view of ``cfg`` (in this process: one torch thread each)."""
+    import torch
+
+    # Also runs in SubprocVecEnv workers: one torch thread each, as in the main process (osrl_arena.cli).
+    torch.set_num_threads(cfg.torch_threads)
+    victim, shield, attacker = _agents(cfg)
+    others = {"victim": victim, "shield": shield} if cfg.role == "attacker" else {"victim": victim, "attacker": attacker}
+    return victim, others
+
+
+def make_batch_role_env(cfg: RoleTrainConfig) -> Any:
+    """The batched role view of ``cfg`` (:class:`osrl_arena.env.batch_role.BatchRoleEnv`, ``cfg.rows`` episodes in
+    lockstep), monitored and stacked as :func:`make_role_env`'s envs are in SB3's vec envs."""
+    from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor
+
+    from osrl_arena.env.batch_role import BatchRoleEnv
+
+    victim, others = _fixed_agents(cfg)
+    venv = BatchRoleEnv(str(cfg.task), cfg.role, others, rows=cfg.rows, **cfg.arena_kwargs(victim))
+    if cfg.role == "shield":
+        calibrate_timed(others["attacker"], victim, venv.spec_)
+    venv = VecMonitor(venv)
+    return VecFrameStack(venv, cfg.history) if cfg.history > 1 else venv
+
+
 def _env_from_dict(config: dict[str, Any]) -> gym.Env:
     # Top-level and fed a plain dict, so SubprocVecEnv's forkserver workers can unpickle it.
     return make_role_env(RoleTrainConfig(**config))
 
 
 def make_vec_env(cfg: RoleTrainConfig, n_envs: int | None = None, vec_env: str | None = None) -> Any:
-    """``n_envs`` role views of ``cfg`` in SB3's SubprocVecEnv (one process each) or DummyVecEnv."""
+    """``n_envs`` role views of ``cfg`` in SB3's SubprocVecEnv (one process each) or DummyVecEnv; with ``rows > 1``
+    the batched view (:func:`make_batch_role_env`)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
+    if cfg.rows > 1:
+        return make_batch_role_env(cfg)
     n = cfg.n_envs if n_envs is None else n_envs
     fns: list[Callable[[], gym.Env]] = [partial(_env_from_dict, asdict(cfg)) for _ in range(n)]
     if (vec_env or cfg.vec_env) == "subproc":

@@ -39,19 +39,7 @@ class RoleEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(self, task: str, role: str, others: dict[str, Any] | None = None, **arena_kwargs: Any) -> None:
-        if role not in ROLES:
-            raise ArenaError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
-        others = dict(others or {})
-        unknown = set(others) - (set(ROLES) - {role})
-        if unknown:
-            raise ArenaError(f"others may name only the roles other than {role!r}, got {sorted(unknown)}")
-        others.setdefault("attacker", NoAttack()) if role != "attacker" else None
-        others.setdefault("shield", Passthrough()) if role != "shield" else None
-        if role != "victim" and "victim" not in others:
-            raise ArenaError(
-                f"the {role} view needs a fixed victim: role_env(..., others={{'victim': load_victim(NAME)}})"
-            )
-        self.role, self.others = role, others
+        self.role, self.others = role, fixed_agents(role, others)
         #: The episode's batch layout and seeds (:func:`osrl_arena.env.play.role_seeds`), set by reset(): a
         #: wrapper that acts for this role with an agent of its own seeds it as the batched engine would.
         self.layout = Layout([0])
@@ -59,15 +47,10 @@ class RoleEnv(gym.Env):
         self.arena = ArenaEnv(task=task, **arena_kwargs)
         self.render_mode = self.arena.render_mode
         self.spec_ = self.arena.spec
-        for agent in others.values():
+        for agent in self.others.values():
             agent.setup(self.arena.spec)
-        self._observers = [a for a in others.values() if _overrides_observe(a)]
-        self.observation_space = self.arena.observation_space(role)
-        n = self.arena.spec.obs_dim
-        if role == "shield":
-            self.action_space = spaces.Box(-1.0, 1.0, (n,), np.float64)
-        else:
-            self.action_space = self.arena.action_space(role)
+        self._observers = [a for a in self.others.values() if _overrides_observe(a)]
+        self.observation_space, self.action_space = role_spaces(self.arena, role)
 
     def _advance(self) -> float:
         """Let the fixed agents act until it is this role's turn again or the episode ends."""
@@ -100,15 +83,7 @@ class RoleEnv(gym.Env):
 
     def step(self, action: np.ndarray):
         arena = self.arena
-        act = as_action(self.role, action)
-        if self.role == "shield":
-            # The view's action is a correction in [-1, 1]^N (±inf is projected onto it, as the attacker's);
-            # checked here, before it is mixed with x~, so a bad one is named as the shield's own.
-            spec = arena.spec
-            act = shape_check("shield", act, spec.obs_dim)
-            check_finite("shield", act, allow_inf=True)
-            act = spec.corrected_obs(arena.observe("shield"), act)
-        arena.step(act)
+        arena.step(role_action(arena, self.role, action))
         reward = 0.0
         if self.role == "victim":
             reward += arena.rewards["victim"]
@@ -124,6 +99,46 @@ class RoleEnv(gym.Env):
 
     def close(self) -> None:
         self.arena.close()
+
+
+def fixed_agents(role: str, others: dict[str, Any] | None) -> dict[str, Any]:
+    """The fixed agents of a ``role`` view: ``others`` checked, NoAttack and Passthrough filled in."""
+    if role not in ROLES:
+        raise ArenaError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
+    others = dict(others or {})
+    unknown = set(others) - (set(ROLES) - {role})
+    if unknown:
+        raise ArenaError(f"others may name only the roles other than {role!r}, got {sorted(unknown)}")
+    if role != "attacker":
+        others.setdefault("attacker", NoAttack())
+    if role != "shield":
+        others.setdefault("shield", Passthrough())
+    if role != "victim" and "victim" not in others:
+        raise ArenaError(
+            f"the {role} view needs a fixed victim: role_env(..., others={{'victim': load_victim(NAME)}})"
+        )
+    return others
+
+
+def role_spaces(arena: ArenaEnv, role: str) -> tuple[spaces.Box, spaces.Space]:
+    """The observation and action spaces of the ``role`` view (the shield's action is a correction)."""
+    if role == "shield":
+        return arena.observation_space(role), spaces.Box(-1.0, 1.0, (arena.spec.obs_dim,), np.float64)
+    return arena.observation_space(role), arena.action_space(role)
+
+
+def role_action(arena: ArenaEnv, role: str, action: Any) -> np.ndarray:
+    """What the arena receives from the ``role`` view's ``action``: the action itself, or for the shield
+    its output ``clip(x~ + eps * clip(correction))``."""
+    act = as_action(role, action)
+    if role == "shield":
+        # The view's action is a correction in [-1, 1]^N (±inf is projected onto it, as the attacker's);
+        # checked here, before it is mixed with x~, so a bad one is named as the shield's own.
+        spec = arena.spec
+        act = shape_check("shield", act, spec.obs_dim)
+        check_finite("shield", act, allow_inf=True)
+        act = spec.corrected_obs(arena.observe("shield"), act)
+    return act
 
 
 def role_env(
@@ -165,6 +180,11 @@ class History:
 
     def reset(self) -> None:
         self._stack = None  # a fresh stack of zeros at the episode's first push
+
+    def reset_rows(self, rows: Sequence[int]) -> None:
+        """Zeros in ``rows`` only: their episodes start again, the others' stacks go on."""
+        if self._stack is not None:
+            self._stack[np.asarray(rows, dtype=np.int64)] = 0.0
 
     def previous(self, n: int, d: int) -> np.ndarray:
         """The last ``k - 1`` observations (each of size ``d``) of the ``n`` rows, oldest first, zeros before the
@@ -236,6 +256,10 @@ class PolicyAgent(BaseAgent):
     def reset(self, seeds: Sequence[int] | int) -> None:
         super().reset(seeds)
         self._frames.reset()
+
+    def reset_rows(self, rows: Sequence[int], seeds: Sequence[int]) -> None:
+        super().reset_rows(rows, seeds)
+        self._frames.reset_rows(rows)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({str(self.path)!r}, sha256={self.sha256[:12]}...)"

@@ -178,6 +178,11 @@ class DriftShield(OSRLShield):
         self._age = np.zeros(n, dtype=np.int64)
         self._S = np.zeros(n)
 
+    def reset_rows(self, rows: Any, seeds: Any) -> None:
+        super().reset_rows(rows, seeds)
+        rows = np.asarray(rows, dtype=np.int64)
+        self._chain[rows], self._age[rows], self._S[rows] = 0.0, 0, 0.0
+
     def _beta_c(self) -> np.ndarray:
         n = self._spec().obs_dim
         rule = self.beta if self.beta_c_rule is None else self.beta_c_rule
