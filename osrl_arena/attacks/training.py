@@ -251,18 +251,20 @@ def _fixed_agents(cfg: RoleTrainConfig) -> tuple[Any, dict[str, Any]]:
     return victim, others
 
 
-def make_batch_role_env(cfg: RoleTrainConfig) -> Any:
-    """The batched role view of ``cfg`` (:class:`osrl_arena.env.batch_role.BatchRoleEnv`, ``cfg.rows`` episodes in
-    lockstep), monitored and stacked as :func:`make_role_env`'s envs are in SB3's vec envs."""
+def make_batch_role_env(cfg: RoleTrainConfig, rows: int | None = None, monitor: bool = True) -> Any:
+    """The batched role view of ``cfg`` (:class:`osrl_arena.env.batch_role.BatchRoleEnv`, ``rows`` episodes in
+    lockstep, default ``cfg.rows``), monitored and stacked as :func:`make_role_env`'s envs are in SB3's vec envs."""
     from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor
 
     from osrl_arena.env.batch_role import BatchRoleEnv
 
     victim, others = _fixed_agents(cfg)
-    venv = BatchRoleEnv(str(cfg.task), cfg.role, others, rows=cfg.rows, **cfg.arena_kwargs(victim))
+    venv = BatchRoleEnv(str(cfg.task), cfg.role, others, rows=cfg.rows if rows is None else rows,
+                        **cfg.arena_kwargs(victim))
     if cfg.role == "shield":
         calibrate_timed(others["attacker"], victim, venv.spec_)
-    venv = VecMonitor(venv)
+    if monitor:
+        venv = VecMonitor(venv)
     return VecFrameStack(venv, cfg.history) if cfg.history > 1 else venv
 
 
@@ -354,6 +356,27 @@ def evaluate_in_role_env(
     return returns
 
 
+def evaluate_in_batch_role_env(
+    model: Any, venv: Any, seed: int, norm: Mapping[str, Any] | None = None, role: str = "attacker"
+) -> np.ndarray:
+    """Victim returns under ``model`` (deterministic) over the first episode of each row of a batched role view
+    (:func:`make_batch_role_env`) seeded ``seed``: what :func:`evaluate_in_role_env` measures, all rows at once.
+
+    Returns:
+        float64 array of shape ``(venv.num_envs,)``.
+    """
+    sign = -1.0 if role == "attacker" else 1.0
+    venv.seed(seed)
+    obs = venv.reset()
+    returns, live = np.zeros(venv.num_envs), np.ones(venv.num_envs, dtype=bool)
+    while live.any():
+        action, _ = model.predict(_normalize(np.asarray(obs), norm), deterministic=True)
+        obs, reward, dones, _ = venv.step(action)
+        returns[live] += sign * reward[live].astype(np.float64)
+        live &= ~dones
+    return returns
+
+
 def victim_returns(
     attacker: Any, victim: Any, shield: Any, cfg: RoleTrainConfig, episodes: int, seed: int = 0
 ) -> np.ndarray:
@@ -426,9 +449,15 @@ def _progress_callback(cfg: RoleTrainConfig, run: Path, meta: dict[str, Any], no
         def evaluate(self) -> None:
             t = self.model.num_timesteps
             self.last_eval = t
-            if self.eval_env is None:
-                self.eval_env = make_role_env(cfg, monitor=False)
-            returns = evaluate_in_role_env(self.model, self.eval_env, cfg.eval_episodes, EVAL_SEED, norm_of(), cfg.role)
+            if cfg.rows > 1:  # the batched view's runs evaluate batched too: one row per episode
+                if self.eval_env is None:
+                    self.eval_env = make_batch_role_env(cfg, rows=cfg.eval_episodes, monitor=False)
+                returns = evaluate_in_batch_role_env(self.model, self.eval_env, EVAL_SEED, norm_of(), cfg.role)
+            else:
+                if self.eval_env is None:
+                    self.eval_env = make_role_env(cfg, monitor=False)
+                returns = evaluate_in_role_env(self.model, self.eval_env, cfg.eval_episodes, EVAL_SEED, norm_of(),
+                                               cfg.role)
             mean, std = float(returns.mean()), float(returns.std())
             with open(run / "progress.csv", "a", newline="") as fh:
                 csv.writer(fh).writerow([t, round(self.wall(), 1), round(mean, 2), round(std, 2)])
@@ -788,7 +817,9 @@ def ship_role(
 
 __all__ = [
     "RoleTrainConfig",
+    "evaluate_in_batch_role_env",
     "evaluate_in_role_env",
+    "make_batch_role_env",
     "make_role_env",
     "make_vec_env",
     "resolve_config",

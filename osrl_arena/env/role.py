@@ -15,7 +15,9 @@ victim        the shield's output             the task's action space           
 The shield acts by correction because SB3 needs a bounded action space and the truth always lies within
 eps of x~ (Definition 1), so nothing a useful shield could output is lost. Truncation at the task's time
 limit stays truncation. ``history=k`` stacks the last k observations with supersuit's ``frame_stack_v1``
-(so a learned attacker or shield can see how the state has been moving).
+(so a learned attacker or shield can see how the state has been moving). A view plays one episode, so its
+fixed agents compute a whole 16-row block per step for it; :class:`osrl_arena.env.batch_role.BatchRoleEnv`
+plays many in lockstep, the same episodes bit for bit.
 """
 
 from __future__ import annotations
