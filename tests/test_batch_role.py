@@ -270,3 +270,28 @@ def test_bad_batched_runs_are_one_line_exit_2(argv, message, tmp_path, capsys):
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
     assert not (tmp_path / "run").exists()
+
+
+def test_batched_evaluation_is_each_rows_first_episode_as_alone():
+    from osrl_arena.attacks.training import evaluate_in_batch_role_env
+
+    victim = _victim()
+    policy = TanhShield()
+
+    class Model:  # SB3's predict interface over the deterministic policy
+        def predict(self, obs, deterministic=True):
+            return policy.correction(obs), None
+
+    def venv():
+        v = BatchRoleEnv("InvertedPendulum-v5", "shield", {"victim": victim, "attacker": UniformNoise()}, rows=3, **KW)
+        policy.setup(v.spec_)
+        return v
+
+    v = venv()
+    returns = evaluate_in_batch_role_env(Model(), v, seed=7, role="shield")
+    v.seed(7)
+    v.reset()
+    seeds = v.episode_seed.copy()
+    assert np.array_equal(returns, evaluate_in_batch_role_env(Model(), venv(), seed=7, role="shield"))
+    for ret, seed in zip(returns, seeds):
+        assert ret == _rewards_as_float32_sum(victim, UniformNoise(), TanhShield(), int(seed), **KW)[0]
