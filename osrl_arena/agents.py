@@ -150,7 +150,7 @@ class BaseAgent:
 
     def reset_rows(self, rows: Sequence[int], seeds: Sequence[int]) -> None:
         """Start new episodes in ``rows`` only, the other rows' episodes going on (the batched role view's
-        auto-reset, :class:`osrl_arena.env.role.BatchRoleEnv`): each row's RNG seeded with its seed and its
+        auto-reset, :class:`osrl_arena.env.batch_role.BatchRoleEnv`): each row's RNG seeded with its seed and its
         memory left as :meth:`reset` leaves a row, so the row then plays exactly as after ``reset``.
 
         An agent whose ``reset`` clears more than the RNGs extends this too, clearing the same state of the

@@ -19,8 +19,8 @@ each ``= i (mod 16)``, so an episode sits at the position of its block that its 
 other driver. An episode therefore plays exactly as the same seed played through ``RoleEnv``, the AEC env or
 :func:`~osrl_arena.env.batch.play_batch` (with the same actions of the role), bit for bit: restarting a row
 calls the fixed agents' ``reset_rows`` (:meth:`osrl_arena.agents.BaseAgent.reset_rows`), which leaves the
-row as ``reset`` does and the other rows alone. Agents that keep per-episode state without ``reset_rows``
-are refused when the view is made.
+row as ``reset`` does and the other rows alone. An agent without ``reset_rows`` is refused when the view is
+made; one whose ``reset`` clears state that its ``reset_rows`` does not, at its first restart.
 """
 
 from __future__ import annotations
