@@ -77,7 +77,7 @@ def test_shield_view_rows_are_the_aec_episodes_with_a_pool_restarting_rows_mid_b
     from osrl_arena.attacks import make_attacker
 
     victim = _victim()
-    pool = "mix(uniform:0.4,pgd-action:0.6)"
+    pool = "mix(uniform:0.4,fgsm-action:0.6)"
     venv = BatchRoleEnv("InvertedPendulum-v5", "shield", {"victim": victim, "attacker": make_attacker(pool, victim)},
                         rows=5, **KW)
     venv.seed(3)

@@ -214,8 +214,8 @@ SHIPPED = sorted(policies_dir().glob("shield-*.json"))
 
 @pytest.mark.parametrize("card_path", SHIPPED, ids=[p.stem for p in SHIPPED])
 def test_every_shipped_shield(card_path: Path) -> None:
-    """sha256 as carded (its victim's too), loads as a LearnedShield, replays its first card episode under its
-    training attacker in the card's eps unit."""
+    """sha256 as carded (its victim's too), loads as a LearnedShield, replays a card episode under its training
+    attacker in the card's eps unit (the lowest-return one: the shortest to replay under a pool of gradient attacks)."""
     from osrl_arena.attacks.registry import calibrate_timed
     from osrl_arena.attacks.training import RoleTrainConfig
 
@@ -230,8 +230,10 @@ def test_every_shipped_shield(card_path: Path) -> None:
     attacker = make_attacker(card["attacker"], victim)
     attacker.setup(arena.spec)
     calibrate_timed(attacker, victim, arena.spec)
-    rec = play_episode(attacker, shield, victim, seed=0, env=arena)
-    assert math.isclose(rec.return_, card["evaluation"]["learned"]["returns"][0], rel_tol=1e-6)
+    learned = card["evaluation"]["learned"]
+    i = int(np.argmin(learned["returns"]))
+    rec = play_episode(attacker, shield, victim, seed=card["evaluation"]["seeds"][i], env=arena)
+    assert math.isclose(rec.return_, learned["returns"][i], rel_tol=1e-6)
 
 
 # ------------------------------------------------------------------- its own shield-aware attacker
