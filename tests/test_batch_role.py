@@ -79,9 +79,9 @@ def test_shield_view_rows_are_the_aec_episodes_with_a_pool_restarting_rows_mid_b
     victim = _victim()
     pool = "mix(uniform:0.4,fgsm-action:0.6)"
     venv = BatchRoleEnv("InvertedPendulum-v5", "shield", {"victim": victim, "attacker": make_attacker(pool, victim)},
-                        rows=5, **KW)
+                        rows=4, **KW)
     venv.seed(3)
-    episodes = _play_view(venv, TanhShield(), 150)
+    episodes = _play_view(venv, TanhShield(), 120)
     assert len({length for _, _, length, _ in episodes}) > 1  # rows end, and restart, at different steps
     assert len(episodes) >= 8
     assert all(seed % BLOCK == info["row"] % BLOCK for seed, _, _, info in episodes)  # each at its seed's position

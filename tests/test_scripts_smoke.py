@@ -76,6 +76,7 @@ def test_help_exits_0(helps, path: str):
     assert "usage:" in done.stdout
 
 
+@pytest.mark.slow  # 11 s; its --help runs in the default suite
 def test_bench_tiny_run():
     done = _run("benchmarks/bench.py", "--envs", "2", "--steps", "40", "--episode-steps", "10", "--repeats", "1")
     assert done.returncode == 0, done.stderr[-2000:]
