@@ -32,10 +32,10 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from osrl_arena.agents import ROLES
 from osrl_arena.env.arena import ArenaEnv, positive_int
-from osrl_arena.env.play import _overrides_observe, role_seeds
+from osrl_arena.env.play import Layout, _overrides_observe, role_seeds
 from osrl_arena.env.role import fixed_agents, role_action, role_spaces
 from osrl_arena.errors import ArenaActionError, ConfigError
-from osrl_arena.rows import BLOCK, layout_seeds, spread
+from osrl_arena.rows import BLOCK
 
 #: Most rows of one view (beyond a few blocks the fixed agents' calls no longer dominate a step).
 MAX_ROWS = 256
@@ -67,8 +67,8 @@ class BatchRoleEnv(VecEnv):
         for agent in self.others.values():
             agent.setup(self.spec_)
         self._observers = [a for a in self.others.values() if _overrides_observe(a)]
-        self._rows = np.arange(n)
-        self._n_rows = -(-n // BLOCK) * BLOCK
+        # Row i holds episodes whose seeds are i (mod 16): the layout of seeds 0..n-1, whatever the seeds.
+        self._layout = Layout(range(n))
         self._streams: list[np.random.Generator | None] = [None] * n
         #: Each row's current episode: its seed and :func:`~osrl_arena.env.play.role_seeds`.
         self.episode_seed = np.zeros(n, dtype=np.int64)
@@ -98,7 +98,7 @@ class BatchRoleEnv(VecEnv):
         self._reset_seeds()
         per_row = [self._new_episode(i) for i in range(self.num_envs)]
         for who, agent in self.others.items():
-            agent.reset(layout_seeds([s[who] for s in per_row], self._rows, self._n_rows))
+            agent.reset(self._layout.seeds([s[who] for s in per_row]))
         for who in ROLES[: ROLES.index(self.role)]:  # every arena starts at the attacker's turn
             self._fixed_turn(who)
         return self._observe()
@@ -114,24 +114,15 @@ class BatchRoleEnv(VecEnv):
         return np.stack([arena.observe(who or self.role) for arena in self.arenas])
 
     def _fixed_turn(self, who: str) -> None:
-        agent = self.others[who]
-        out = np.asarray(agent.act(spread(self._observe(who), self._rows, self._n_rows)))
-        if out.ndim < 1 or out.shape[0] != self._n_rows:
-            raise ArenaActionError(
-                f"{who} agent {getattr(agent, 'name', '') or type(agent).__name__!r} returned actions of shape "
-                f"{out.shape} for a batch of {self._n_rows} rows; act(obs) must return one action per row of obs"
-            )
-        for arena, a in zip(self.arenas, out[: self.num_envs]):
+        for arena, a in zip(self.arenas, self._layout.act(self.others[who], self._observe(who))):
             arena.step(a)
 
     def _end_of_step(self, ended: list[int], rewards: np.ndarray, infos: list[dict[str, Any]]) -> None:
         """After the victim's turn: rewards, the observers' info, and the rows whose episodes ended (restarted)."""
         step_infos = [arena.infos["victim"] for arena in self.arenas]
         if self._observers:
-            batched = {k: spread(np.stack([np.asarray(info[k]) for info in step_infos]), self._rows, self._n_rows)
-                       for k in step_infos[0]}
-            for agent in self._observers:
-                agent.observe(batched)
+            self._layout.observe(self._observers, {k: np.stack([np.asarray(info[k]) for info in step_infos])
+                                                   for k in step_infos[0]})
         done = []
         for i, arena in enumerate(self.arenas):
             rewards[i] += arena.rewards[self.role]
