@@ -230,7 +230,8 @@ def test_every_shipped_best_response(card_path: Path) -> None:
 
     card, zip_path, victim, cfg = _carded(card_path)
     shield = make_shield(cfg.shield, card["victim"])
-    assert shield_sha256(shield) == card["shield_sha256"] != ""
+    assert shield_sha256(shield) == card["shield_sha256"]
+    assert (card["shield_sha256"] == "") == (cfg.shield == "passthrough")  # every other defence has a file
     rec = play_episode(make_attacker(f"learned:{zip_path}", victim), shield, victim, seed=0,
                        env=ArenaEnv(task=card["task"], **cfg.arena_kwargs(victim)))
     assert math.isclose(rec.return_, card["evaluation"]["learned"]["returns"][0], rel_tol=1e-6)

@@ -50,5 +50,7 @@ def test_readme_tables_name_every_attacker_shield_and_victim():
         if name.startswith("zhang2020-"):  # the released agents, by kind and task suffix
             kind, suffix = name.rsplit("-", 1)
             assert f"{kind}-*" in named and f"-{suffix}" in named, name
+        elif name.startswith("br-"):  # one best response per defence, by pattern (docs/results.md lists each)
+            assert "br-*" in named, name
         else:
             assert name in named, name
