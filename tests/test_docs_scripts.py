@@ -77,7 +77,8 @@ def test_worst_case_table_regenerates_the_committed_doc(tmp_path: Path):
     out = tmp_path / "w.md"
     data = REPO / "docs" / "data"
     dbs = ["--db", str(data / "shield_plus_robust.csv.gz"), "--db", str(data / "drift_aware.csv.gz"),
-           "--db", str(data / "paad.csv.gz"), "--db", str(data / "learned_shield.csv.gz")]
+           "--db", str(data / "paad.csv.gz"), "--db", str(data / "learned_shield.csv.gz"),
+           "--db", str(data / "learned_br.csv.gz")]
     assert _run("worst_case_table.py", [*dbs, "--out", str(out)]) == 0
     assert out.read_text() == (REPO / "docs" / "shield_plus_robust.md").read_text()
     assert "## Findings" in out.read_text()
