@@ -222,8 +222,9 @@ BEST_RESPONSES = sorted(policies_dir().glob("br-*.json"))
 
 @pytest.mark.parametrize("card_path", BEST_RESPONSES, ids=[p.stem for p in BEST_RESPONSES])
 def test_every_shipped_best_response(card_path: Path) -> None:
-    """sha256 as carded (its victim's and its defence's files too), replays its first card episode against its
-    defence in the card's eps unit. A best response need not beat noise: it is what the oracle found."""
+    """sha256 as carded (its victim's and its defence's files too), replays a card episode against its defence in
+    the card's eps unit (the lowest-return one, the shortest where episodes can end early, as for the shipped
+    shields). A best response need not beat noise: it is what the oracle found."""
     from osrl_arena.env import ArenaEnv
     from osrl_arena.env.play import play_episode
     from osrl_arena.shields.presets import make_shield, shield_sha256
@@ -232,9 +233,11 @@ def test_every_shipped_best_response(card_path: Path) -> None:
     shield = make_shield(cfg.shield, card["victim"])
     assert shield_sha256(shield) == card["shield_sha256"]
     assert (card["shield_sha256"] == "") == (cfg.shield == "passthrough")  # every other defence has a file
-    rec = play_episode(make_attacker(f"learned:{zip_path}", victim), shield, victim, seed=0,
+    learned = card["evaluation"]["learned"]
+    i = int(np.argmin(learned["returns"]))
+    rec = play_episode(make_attacker(f"learned:{zip_path}", victim), shield, victim, seed=card["evaluation"]["seeds"][i],
                        env=ArenaEnv(task=card["task"], **cfg.arena_kwargs(victim)))
-    assert math.isclose(rec.return_, card["evaluation"]["learned"]["returns"][0], rel_tol=1e-6)
+    assert math.isclose(rec.return_, learned["returns"][i], rel_tol=1e-6)
 
 
 PAAD = sorted(policies_dir().glob("paad-*.json"))
