@@ -95,3 +95,17 @@ def test_loop_trains_ships_and_resumes(tmp_path, capsys):
     _write(tmp_path, CONFIG.replace("episodes = 2", "episodes = 3"))
     assert cli_main(args) == 2  # another config in the same run folder: refused in one line
     assert "another config (fields episodes differ)" in capsys.readouterr().err
+
+
+def test_loop_trains_its_best_responses_in_the_batched_view(tmp_path):
+    """``rows`` in [train]: each best response trains in the batched attacker view against the mixed defence
+    (every row draws its own shield), and its card records the view it trained in."""
+    text = CONFIG.replace("n_steps = 32", "n_steps = 8\nrows = 4")
+    config, run = _write(tmp_path, text), tmp_path / "run"
+    assert cli_main(["psro", str(config), "--run", str(run), "--workers", "1", "--no-progress"]) == 0
+    games = json.loads((run / "games.json").read_text())
+    assert [len(g["attackers"]) for g in games] == [2, 3] and games[0]["defence"].startswith("mix(")
+    card = json.loads((run / "attackers" / "psro-test-br0.json").read_text())
+    assert card["shield"] == games[0]["defence"]
+    assert card["hyperparameters"]["rows"] == 4 and card["hyperparameters"]["n_envs"] == 1
+    assert card["timesteps"] >= 64
