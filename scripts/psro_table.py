@@ -24,7 +24,7 @@ import pandas as pd
 
 from osrl_arena.cli.psro import games_of, load_config
 from osrl_arena.errors import ArenaError
-from osrl_arena.leaderboard.io import load_episodes
+from osrl_arena.leaderboard.io import load_stores
 from osrl_arena.leaderboard.paper_table import mean_ci
 
 REPO = Path(__file__).resolve().parents[1]
@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         cfg = load_config(args.config)
-        text = render(pd.concat([load_episodes(db) for db in args.db], ignore_index=True), cfg, args.db, args.config)
+        text = render(load_stores(args.db), cfg, args.db, args.config)
     except ArenaError as err:
         print(f"psro_table: error: {err}", file=sys.stderr)
         return 2

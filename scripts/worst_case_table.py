@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from osrl_arena.errors import ArenaError
-from osrl_arena.leaderboard.io import load_episodes
+from osrl_arena.leaderboard.io import load_stores
 from osrl_arena.leaderboard.metrics import frontier, solve_zero_sum
 from osrl_arena.leaderboard.paper_table import mean_ci
 
@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="Markdown file to write (default: print)")
     args = parser.parse_args(argv)
     try:
-        text = render(pd.concat([load_episodes(db) for db in args.db], ignore_index=True), args.db)
+        text = render(load_stores(args.db), args.db)
     except ArenaError as err:
         print(f"worst_case_table: error: {err}", file=sys.stderr)
         return 2

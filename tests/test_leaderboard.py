@@ -330,6 +330,27 @@ def test_load_episodes_roundtrip_and_errors(episodes, tmp_path):
         load_episodes(thin)
 
 
+def test_stores_join_and_an_episode_in_two_is_refused(episodes, tmp_path, capsys):
+    """``--db`` repeats: the stores' rows join (a SQLite store and a CSV export alike), and an episode found in
+    two of them (which would count twice) is refused in one line, exit code 2."""
+    from osrl_arena.cli import main as cli_main
+    from osrl_arena.leaderboard.io import load_stores
+
+    reacher = episodes["task"] == "Reacher-v5"
+    _write_db(tmp_path / "a.db", episodes[reacher])
+    episodes[~reacher].to_csv(tmp_path / "b.csv.gz", index=False)
+    joined = load_stores([tmp_path / "a.db", tmp_path / "b.csv.gz"])
+    assert len(joined) == len(episodes) and set(joined["task"]) == set(episodes["task"])
+    assert cli_main(["leaderboard", "--db", str(tmp_path / "a.db"), "--db", str(tmp_path / "b.csv.gz"), "--reps", "20"]) == 0
+    assert "Reacher-v5, eps = 1.5" in capsys.readouterr().out
+    episodes[reacher].head(3).to_csv(tmp_path / "c.csv", index=False)
+    with pytest.raises(ArenaError, match=r"3 episodes are in more than one store.*a\.db' and '.*c\.csv'"):
+        load_stores([tmp_path / "a.db", tmp_path / "c.csv"])
+    assert cli_main(["leaderboard", "--db", str(tmp_path / "a.db"), "--db", str(tmp_path / "a.db")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "twice in" in err and "pass each store once" in err
+
+
 def test_cli_subcommands(episodes, tmp_path, capsys):
     db = tmp_path / "r.db"
     _write_db(db, episodes)

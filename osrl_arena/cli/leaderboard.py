@@ -10,7 +10,9 @@ import argparse
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--db", required=True, metavar="PATH", help="results store: SQLite file with an `episodes` table")
+    p.add_argument("--db", required=True, action="append", metavar="PATH",
+                   help="results store: SQLite file with an `episodes` table, or a CSV export of one; repeat to "
+                        "join several (e.g. the exports in docs/data/)")
     p.add_argument("--task", default=None, metavar="T", help="only this task (Gymnasium id); default all")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap and of the ladder's match order")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples per interval")
@@ -41,21 +43,21 @@ def register(subparsers) -> None:
 
 
 def run_leaderboard(args: argparse.Namespace) -> int:
-    from osrl_arena.leaderboard.io import load_episodes
+    from osrl_arena.leaderboard.io import load_stores
     from osrl_arena.leaderboard.tables import leaderboard_text
 
-    df = load_episodes(args.db)
+    df = load_stores(args.db)
     print(leaderboard_text(df, args.task, by=args.by, rng=args.seed, reps=args.reps), end="")
     return 0
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from osrl_arena.leaderboard.io import check_report_folder, load_episodes
+    from osrl_arena.leaderboard.io import check_report_folder, load_stores
 
     check_report_folder(args.out)  # before loading the store (and the plotting libraries)
     from osrl_arena.leaderboard.report import write_report
 
-    df = load_episodes(args.db)
+    df = load_stores(args.db)
     md, page = write_report(df, args.out, args.task, rng=args.seed, reps=args.reps,
                             figure5_value="return" if args.raw else "norm_return")
     print(f"wrote {md}\nwrote {page}")

@@ -1,12 +1,13 @@
 """Reading episode rows from the results store.
 
 All reading of the store is in :func:`load_episodes`, so that a change of store (format, table, schema)
-changes this one function and nothing downstream.
+changes this one function and nothing downstream; :func:`load_stores` joins several stores' rows.
 """
 
 from __future__ import annotations
 
 import sqlite3
+from collections.abc import Sequence
 from pathlib import Path
 
 import pandas as pd
@@ -56,6 +57,35 @@ def load_episodes(db_path: str | Path) -> pd.DataFrame:
     finally:
         con.close()
     return _checked(df, path)
+
+
+#: What makes an episode the same episode in two stores (``eps_unit`` and ``max_episode_steps`` too where a store has them).
+_EPISODE_KEY = ("task", "victim", "shield", "attacker", "eps", "attack_rate", "schedule", "seed")
+
+
+def load_stores(db_paths: Sequence[str | Path]) -> pd.DataFrame:
+    """The episode rows of several results stores (each as :func:`load_episodes` reads it), as one DataFrame.
+
+    Raises:
+        ArenaError: as :func:`load_episodes` does, or if one episode (the same task, victim, shield, attacker,
+            eps, attack rate, schedule and seed) is in two of the stores, which would count it twice.
+    """
+    if not db_paths:
+        raise ArenaError("no results store given: pass at least one --db")
+    frames = [load_episodes(p).assign(_store=str(p)) for p in db_paths]
+    df = pd.concat(frames, ignore_index=True)
+    key = [*_EPISODE_KEY, *(c for c in ("eps_unit", "max_episode_steps") if c in df.columns)]
+    twice = df[df.duplicated(key, keep=False)]
+    if not twice.empty:
+        first = twice.iloc[0]
+        same = twice[key].astype(str).agg("|".join, axis=1)  # as strings, so that NaN matches NaN
+        stores = sorted(set(twice.loc[same == same.iloc[0], "_store"]))
+        where = f"in {' and '.join(repr(s) for s in stores)}" if len(stores) > 1 else f"twice in {stores[0]!r}"
+        n = int(df.duplicated(key).sum())
+        raise ArenaError(f"{n} episode{'s are' if n > 1 else ' is'} in more than one store, e.g. {first['attacker']} against "
+                         f"{first['victim']} + {first['shield']} at eps {first['eps']:g}, seed {first['seed']}, {where}: "
+                         "pass each store once")
+    return df.drop(columns="_store")
 
 
 def _checked(df: pd.DataFrame, path: Path) -> pd.DataFrame:
