@@ -78,7 +78,7 @@ def test_worst_case_table_regenerates_the_committed_doc(tmp_path: Path):
     data = REPO / "docs" / "data"
     dbs = ["--db", str(data / "shield_plus_robust.csv.gz"), "--db", str(data / "drift_aware.csv.gz"),
            "--db", str(data / "paad.csv.gz"), "--db", str(data / "learned_shield.csv.gz"),
-           "--db", str(data / "learned_br.csv.gz")]
+           "--db", str(data / "learned_br.csv.gz"), "--db", str(data / "learned_br_rest.csv.gz")]
     assert _run("worst_case_table.py", [*dbs, "--out", str(out)]) == 0
     assert out.read_text() == (REPO / "docs" / "shield_plus_robust.md").read_text()
     assert "## Findings" in out.read_text()
@@ -86,7 +86,9 @@ def test_worst_case_table_regenerates_the_committed_doc(tmp_path: Path):
 
 def test_larger_eps_table_regenerates_the_committed_doc(tmp_path: Path):
     out = tmp_path / "l.md"
-    assert _run("worst_case_table.py", ["--db", str(REPO / "docs" / "data" / "larger_eps.csv.gz"), "--out", str(out)]) == 0
+    data = REPO / "docs" / "data"
+    dbs = ["--db", str(data / "larger_eps.csv.gz"), "--db", str(data / "learned_br_larger_eps.csv.gz")]
+    assert _run("worst_case_table.py", [*dbs, "--out", str(out)]) == 0
     assert out.read_text() == (REPO / "docs" / "larger_eps.md").read_text()
 
 
