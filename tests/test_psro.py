@@ -98,8 +98,8 @@ def test_loop_trains_ships_and_resumes(tmp_path, capsys):
 
 
 def test_loop_trains_its_best_responses_in_the_batched_view(tmp_path):
-    """``rows`` in [train]: each best response trains in the batched attacker view against the mixed defence
-    (every row draws its own shield), and its card records the view it trained in."""
+    """``rows`` in [train]: each best response trains in the batched attacker view against the mixed defence,
+    and its card records the view it trained in."""
     text = CONFIG.replace("n_steps = 32", "n_steps = 8\nrows = 4")
     config, run = _write(tmp_path, text), tmp_path / "run"
     assert cli_main(["psro", str(config), "--run", str(run), "--workers", "1", "--no-progress"]) == 0
