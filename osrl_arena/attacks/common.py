@@ -146,12 +146,7 @@ def repair(
         sub = (x[bad], eps[bad], low[bad], high[bad], None if cen is None else cen[bad], None if rad is None else rad[bad])
         a_b, anc_b = a[bad], anc[bad]
         anchor_ok = _feasible(anc_b, *sub)
-        t_lo, t_hi = np.zeros(a_b.shape), np.ones(a_b.shape)
-        for _ in range(iters):
-            mid = 0.5 * (t_lo + t_hi)
-            f = _feasible(anc_b + mid * (a_b - anc_b), *sub)
-            t_lo = np.where(f, mid, t_lo)
-            t_hi = np.where(f, t_hi, mid)
+        t_lo = _segment_bisection(a_b, anc_b, sub, iters)
         fixed = anc_b + t_lo * (a_b - anc_b)
     a = a.copy()
     a[bad] = np.where(anchor_ok, fixed, 0.0)
@@ -159,6 +154,68 @@ def repair(
     rows_ok[np.nonzero(bad)[0][~anchor_ok]] = False
     a[~rows_ok] = 0.0
     return a, rows_ok
+
+
+#: The spacing of float64 in [0.5, 1): after 53 halvings of [0, 1] the bisection's ends are neighbouring
+#: multiples of it.
+_ULP_BELOW_ONE = 2.0**-53
+#: 1 - k * 2**-53 >= 0.5 for every k <= 2**52.
+_MAX_K = 2**52
+
+
+def _segment_bisection(a: np.ndarray, anc: np.ndarray, sub: tuple, iters: int) -> np.ndarray:
+    """The bisection of :func:`repair`: per entry, the ``t`` that ``iters`` halvings of ``[0, 1]`` end at on the
+    segment ``anc + t (a - anc)``, bit for bit, found in a few dozen evaluations instead of ``iters``.
+
+    Feasibility along the segment is a prefix (the constraints are intervals of ``x~``, monotone in ``t``).
+    After 53 halvings the ends are neighbouring multiples of 2**-53; once they are, a midpoint rounds back onto
+    one of them, except that ``(1 - 2**-53 + 1) / 2`` rounds to 1, so the 54th halving tries ``t = 1`` itself.
+    Hence with ``iters >= 54`` the answer is 1 if ``1 - 2**-53`` and 1 are feasible, else the largest feasible
+    ``t = 1 - k 2**-53`` when that is >= 0.5: the smallest feasible ``k``, found by galloping (k = 1, 2, 4, ...)
+    and then halving the last gap. Entries whose answer is below 0.5 run the halvings themselves.
+    """
+    t_lo = np.zeros(a.shape)
+    todo = np.ones(a.shape, dtype=bool)
+
+    def feasible_at(t: np.ndarray | float, idx: np.ndarray) -> np.ndarray:
+        return _feasible(anc[idx] + t * (a[idx] - anc[idx]), *(None if v is None else v[idx] for v in sub))
+
+    if iters >= 54 and a.size:
+        bad_k = np.zeros(a.shape, dtype=np.int64)  # k known infeasible (0 stands for t = 1, never needed)
+        good_k = np.zeros(a.shape, dtype=np.int64)  # smallest k known feasible (0: none yet)
+        k, idx = 1, np.flatnonzero(todo)
+        while len(idx) and k <= _MAX_K:
+            f = feasible_at(1.0 - k * _ULP_BELOW_ONE, idx)
+            good_k[idx[f]] = k
+            bad_k[idx[~f]] = k
+            idx = idx[~f]
+            k *= 2
+        found = np.flatnonzero(good_k)
+        lo_k, hi_k = bad_k[found], good_k[found]
+        while True:
+            gap = np.flatnonzero(hi_k - lo_k > 1)
+            if not len(gap):
+                break
+            mid = (lo_k[gap] + hi_k[gap]) // 2
+            f = feasible_at(1.0 - mid * _ULP_BELOW_ONE, found[gap])
+            hi_k[gap[f]] = mid[f]
+            lo_k[gap[~f]] = mid[~f]
+        t_lo[found] = 1.0 - hi_k * _ULP_BELOW_ONE
+        top = found[hi_k == 1]
+        if len(top):
+            t_lo[top[feasible_at(1.0, top)]] = 1.0
+        todo[found] = False
+    idx = np.flatnonzero(todo)
+    if len(idx):
+        a_r, anc_r, sub_r = a[idx], anc[idx], tuple(None if v is None else v[idx] for v in sub)
+        lo, hi = np.zeros(len(idx)), np.ones(len(idx))
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            f = _feasible(anc_r + mid * (a_r - anc_r), *sub_r)
+            lo = np.where(f, mid, lo)
+            hi = np.where(f, hi, mid)
+        t_lo[idx] = lo
+    return t_lo
 
 
 def finalize(a: np.ndarray, x: np.ndarray, spec: ArenaSpec) -> np.ndarray:
