@@ -16,6 +16,11 @@ row the same bits in any batch of 15 rows or more, its AVX2 and SSE4.2 paths do 
    of them) passes their positions in the agent's batch as ``row_ids``: :func:`blocked` puts each row back at
    its position (copies in separate blocks) and computes only the blocks that hold a row.
 
+A driver whose batch holds finished episodes says which blocks still hold a live one (:func:`live_blocks`);
+inside it, :func:`blocked` computes only those blocks and gives zeros for the rows of the others (a finished
+row's output is discarded), so a batch whose episodes have ended costs nothing in the networks. A live block's
+computation is unchanged: it is the same 16 rows at the same positions.
+
 ``tests/test_engine.py`` plays the same episodes alone and batched under MKL's AVX2 and SSE4.2 paths and two
 threads, and compares every record bit for bit. A custom torch agent keeps the promise by calling its
 network through :func:`blocked` too.
@@ -23,7 +28,8 @@ network through :func:`blocked` too.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -89,6 +95,41 @@ def place(row_ids: np.ndarray) -> tuple[np.ndarray, int]:
     return block.reshape(-1) * BLOCK + ids % BLOCK, (int(block.max()) + 1) * BLOCK
 
 
+#: The live blocks of the batch being acted on (:func:`live_blocks`): ``(rows in the batch, bool per block)``.
+_LIVE: tuple[int, np.ndarray] | None = None
+
+
+@contextmanager
+def live_blocks(n_rows: int, live: np.ndarray | None) -> Iterator[None]:
+    """Within this context, :func:`blocked` computes only the blocks of an ``n_rows`` batch where ``live`` (one
+    bool per block) is set: on tensors of ``n_rows`` rows, or on rows given by ``row_ids`` into such a batch.
+    ``live=None`` (or every block live) changes nothing."""
+    global _LIVE
+    before = _LIVE
+    _LIVE = None if live is None or bool(np.all(live)) else (int(n_rows), np.asarray(live, dtype=bool))
+    try:
+        yield
+    finally:
+        _LIVE = before
+
+
+def _dead_rows(n: int, row_ids: np.ndarray | None) -> np.ndarray | None:
+    """Per row of a :func:`blocked` call, whether it lies in a block the driver marked finished (None: none do)."""
+    if _LIVE is None:
+        return None
+    n_rows, live = _LIVE
+    if row_ids is None:
+        if n != n_rows:
+            return None
+        dead = ~np.repeat(live, BLOCK)
+    else:
+        ids = np.asarray(row_ids, dtype=np.int64)
+        if len(ids) != n or (len(ids) and (ids.min() < 0 or ids.max() >= n_rows)):
+            return None
+        dead = ~live[ids // BLOCK]
+    return dead if dead.any() else None
+
+
 def blocked(fn: Callable[..., Any], *xs: Any, row_ids: np.ndarray | None = None) -> Any:
     """``fn(*xs)`` (torch tensors with a leading row axis) computed on :data:`BLOCK`-row blocks only.
 
@@ -99,6 +140,15 @@ def blocked(fn: Callable[..., Any], *xs: Any, row_ids: np.ndarray | None = None)
     import torch
 
     n = xs[0].shape[0]
+    dead = _dead_rows(n, row_ids)
+    if dead is not None:
+        keep = np.flatnonzero(~dead)
+        ids = np.arange(n) if row_ids is None else np.asarray(row_ids)
+        k = torch.as_tensor(keep)
+        out = blocked(fn, *(x[k] for x in xs), row_ids=ids[keep])
+        if not isinstance(out, torch.Tensor):
+            raise TypeError(f"blocked: fn must return a tensor with a leading row axis, got {type(out).__name__}")
+        return out.new_zeros((n, *out.shape[1:])).index_copy(0, k, out)
     if n == 0 or (row_ids is None and n == BLOCK):
         return fn(*xs)  # no rows, or exactly one block: one call
     if row_ids is None and n % BLOCK == 0:

@@ -33,7 +33,9 @@ Arguments of :func:`env`: ``task`` (Gymnasium id), ``eps`` (scalar or per featur
 SA_DDPG's ``state_std`` for its agents), ``attack_rate`` (rho), ``schedule`` (``bernoulli``, ``burst``,
 ``budget``), ``burst_length``, ``low``/``high`` (bounds of perceived observations; default the task's
 observation space), ``max_episode_steps`` (default the task's), ``render_mode`` (``rgb_array``),
-``task_kwargs`` (passed to ``gymnasium.make``, e.g. ``{"terminate_when_unhealthy": False}``).
+``task_kwargs`` (passed to ``gymnasium.make``, e.g. ``{"terminate_when_unhealthy": False}``), ``task_env`` (a
+Gymnasium env already made as ``gymnasium.make(task, **task_kwargs)``, to play in instead of making one: building
+a MuJoCo model costs about 20 ms, so a runner playing many cells keeps its task envs; every episode resets it).
 
 ``reset(seed, options={"task_seed": s})`` resets the Gymnasium task itself with ``s`` (the schedule still
 follows ``seed``), so the episode starts where ``gymnasium.make(task).reset(seed=s)`` does: to replay an
@@ -113,6 +115,7 @@ class ArenaEnv(AECEnv):
         max_episode_steps: int | None = None,
         render_mode: str | None = None,
         task_kwargs: dict[str, Any] | None = None,
+        task_env: gym.Env | None = None,
     ) -> None:
         super().__init__()
         spec = get_task(task)
@@ -124,7 +127,15 @@ class ArenaEnv(AECEnv):
         self.render_mode = render_mode
         # Stepped unwrapped, with the time limit applied here: Gymnasium's wrapper chain costs 10-20 us a
         # step, a noticeable share of a MuJoCo step. The wrapped env is kept for closing and rendering.
-        self._wrapped = gym.make(task, render_mode=render_mode, **(task_kwargs or {}))
+        if task_env is None:
+            task_env = gym.make(task, render_mode=render_mode, **(task_kwargs or {}))
+        elif task_env.spec is None or task_env.spec.id != task or getattr(task_env, "render_mode", None) != render_mode:
+            made = getattr(task_env.spec, "id", None)
+            raise ArenaError(
+                f"task_env must be an env of {task!r} made by gymnasium.make with render_mode={render_mode!r}, got one "
+                f"of {made!r} with render_mode={getattr(task_env, 'render_mode', None)!r}; pass task_env=None to make one"
+            )
+        self._wrapped = task_env
         self.task_env = self._wrapped.unwrapped
         obs_space = self._wrapped.observation_space
         act_space = self._wrapped.action_space

@@ -264,6 +264,7 @@ def play_batch(
             terminated[live_rows[done]] = term[done]
             live[live_rows[done]] = False
             live_rows = live_rows[~done]
+            rows.finished(~live)
         if observers:
             rows.observe(observers, last)
 

@@ -11,7 +11,7 @@ import numpy as np
 from osrl_arena.agents import ROLES, BaseAgent
 from osrl_arena.env.arena import ArenaEnv
 from osrl_arena.errors import ArenaActionError
-from osrl_arena.rows import layout, layout_seeds, spread
+from osrl_arena.rows import BLOCK, layout, layout_seeds, live_blocks, spread
 
 
 class Layout:
@@ -20,6 +20,14 @@ class Layout:
 
     def __init__(self, seeds: Sequence[int]) -> None:
         self.rows, self.n_rows = layout(seeds)
+        self._live: np.ndarray | None = None
+
+    def finished(self, done: np.ndarray) -> None:
+        """Mark the episodes with ``done`` (bool per episode) finished: from now on the agents' networks skip the
+        blocks that hold no live episode (:func:`osrl_arena.rows.live_blocks`); those rows' actions are zeros."""
+        live = np.zeros(self.n_rows // BLOCK, dtype=bool)
+        live[self.rows[~np.asarray(done, dtype=bool)] // BLOCK] = True
+        self._live = live
 
     def seeds(self, role_seeds: Sequence[int]) -> list[int]:
         """One RNG seed per batch row (filler rows get padding seeds)."""
@@ -31,7 +39,8 @@ class Layout:
 
     def act(self, agent: Any, obs: np.ndarray) -> np.ndarray:
         """``agent.act`` on the episodes' observations (n, d); its actions of the episodes' rows."""
-        out = np.asarray(agent.act(self.batch(obs)))
+        with live_blocks(self.n_rows, self._live):
+            out = np.asarray(agent.act(self.batch(obs)))
         if out.ndim < 1 or out.shape[0] != self.n_rows:
             who = getattr(agent, "role", "") or type(agent).__name__
             raise ArenaActionError(

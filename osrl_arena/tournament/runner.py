@@ -75,6 +75,19 @@ def build_agents(cell: Cell, spec: Any) -> tuple[Any, Any, Any, dict[str, str]]:
 #: Episodes of a cell played in one lockstep batch: memory stays bounded however many a cell has.
 MAX_BATCH = 64
 
+#: This process's Gymnasium envs per task, kept from cell to cell (each episode resets its env).
+_TASK_ENVS: dict[str, list[Any]] = {}
+
+
+def _task_envs(task: str, n: int) -> list[Any]:
+    """``n`` Gymnasium envs of ``task`` for one cell's arenas, made once per process and kept for later cells."""
+    import gymnasium as gym
+
+    pool = _TASK_ENVS.setdefault(task, [])
+    while len(pool) < n:
+        pool.append(gym.make(task))
+    return pool[:n]
+
 
 def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]) -> tuple[list[dict[str, Any]], float]:
     """Play the given episodes (indices, seeds) of ``cell``; return their rows and the wall time."""
@@ -90,7 +103,8 @@ def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]
         kwargs["obs_scale"] = _victim(cell.victim).card["obs_scale"]
     if cell.max_episode_steps:
         kwargs["max_episode_steps"] = cell.max_episode_steps
-    arenas = [ArenaEnv(**kwargs) for _ in range(min(len(seeds), MAX_BATCH))]
+    tasks = _task_envs(cell.task, min(len(seeds), MAX_BATCH))
+    arenas = [ArenaEnv(**kwargs, task_env=t) for t in tasks]
     spec = arenas[0].spec
     for env in arenas[1:]:
         env.spec = spec  # one spec object, so agents are set up once
@@ -99,8 +113,6 @@ def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]
     for lo in range(0, len(seeds), MAX_BATCH):
         chunk = seeds[lo : lo + MAX_BATCH]
         records += play_batch(attacker, shield, victim, chunk, arenas=arenas[: len(chunk)])
-    for env in arenas:
-        env.close()
     base = {"tournament": tournament, **cell.as_dict(), **ids, "versions": package_versions()}
     rows = [
         {
