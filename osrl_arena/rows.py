@@ -19,7 +19,9 @@ row the same bits in any batch of 15 rows or more, its AVX2 and SSE4.2 paths do 
 A driver whose batch holds finished episodes says which blocks still hold a live one (:func:`live_blocks`);
 inside it, :func:`blocked` computes only those blocks and gives zeros for the rows of the others (a finished
 row's output is discarded), so a batch whose episodes have ended costs nothing in the networks. A live block's
-computation is unchanged: it is the same 16 rows at the same positions.
+computation is unchanged: it is the same 16 rows at the same positions. Inside an agent's ``act``, a tensor of
+exactly the batch's row count passed without ``row_ids`` is taken to be the batch's rows in order (as every
+agent here passes it); anything else names its rows with ``row_ids``.
 
 ``tests/test_engine.py`` plays the same episodes alone and batched under MKL's AVX2 and SSE4.2 paths and two
 threads, and compares every record bit for bit. A custom torch agent keeps the promise by calling its
@@ -141,14 +143,22 @@ def blocked(fn: Callable[..., Any], *xs: Any, row_ids: np.ndarray | None = None)
 
     n = xs[0].shape[0]
     dead = _dead_rows(n, row_ids)
-    if dead is not None:
-        keep = np.flatnonzero(~dead)
-        ids = np.arange(n) if row_ids is None else np.asarray(row_ids)
-        k = torch.as_tensor(keep)
-        out = blocked(fn, *(x[k] for x in xs), row_ids=ids[keep])
-        if not isinstance(out, torch.Tensor):
-            raise TypeError(f"blocked: fn must return a tensor with a leading row axis, got {type(out).__name__}")
-        return out.new_zeros((n, *out.shape[1:])).index_copy(0, k, out)
+    if dead is None:
+        return _blocked(fn, *xs, row_ids=row_ids)
+    keep = np.flatnonzero(~dead)
+    ids = np.arange(n) if row_ids is None else np.asarray(row_ids)
+    k = torch.as_tensor(keep)
+    out = _blocked(fn, *(x[k] for x in xs), row_ids=ids[keep])
+    if not isinstance(out, torch.Tensor):
+        raise TypeError(f"blocked: fn must return a tensor with a leading row axis, got {type(out).__name__}")
+    return out.new_zeros((n, *out.shape[1:])).index_copy(0, k, out)
+
+
+def _blocked(fn: Callable[..., Any], *xs: Any, row_ids: np.ndarray | None = None) -> Any:
+    """:func:`blocked` on every row given (no live-block test: the rows are what they are)."""
+    import torch
+
+    n = xs[0].shape[0]
     if n == 0 or (row_ids is None and n == BLOCK):
         return fn(*xs)  # no rows, or exactly one block: one call
     if row_ids is None and n % BLOCK == 0:
@@ -158,7 +168,7 @@ def blocked(fn: Callable[..., Any], *xs: Any, row_ids: np.ndarray | None = None)
         raise ValueError(f"row_ids has {len(ids)} entries for {n} rows")
     target, n_rows = place(ids)
     if n_rows == n and np.array_equal(target, np.arange(n)):  # already in place (e.g. all rows, or copies of them)
-        return blocked(fn, *xs)
+        return _blocked(fn, *xs)
     t = torch.as_tensor(target)
     full = [x.new_zeros((n_rows, *x.shape[1:])).index_copy(0, t, x) for x in xs]
-    return blocked(fn, *full)[t]
+    return _blocked(fn, *full)[t]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from osrl_arena.rows import BLOCK, PAD_SEED, blocked, layout, layout_seeds, occurrence, place, spread
+from osrl_arena.rows import BLOCK, PAD_SEED, blocked, layout, layout_seeds, live_blocks, occurrence, place, spread
 
 
 def test_occurrence_counts_earlier_equal_entries():
@@ -90,3 +90,34 @@ def test_blocked_calls_fn_on_full_blocks_only_and_takes_several_inputs():
     assert blocked(fn, a[:0], b[:0]).shape == (0, 2)  # no rows: one plain call
     with pytest.raises(ValueError, match="3 entries for 4 rows"):
         blocked(fn, a[:4], b[:4], row_ids=np.array([0, 1, 2]))
+
+
+def test_finished_blocks_are_skipped_and_live_rows_keep_their_numbers():
+    """Inside live_blocks, the dead blocks of a batch (and their rows among row_ids, copies included) are not
+    computed and come back as zeros; every live row gets exactly the numbers of the full computation."""
+    net, rng = _net(), np.random.default_rng(3)
+    n_rows = 3 * BLOCK
+    x = torch.as_tensor(rng.normal(size=(n_rows, 11)), dtype=torch.float32)
+    live = np.array([False, True, True])
+    calls = []
+
+    def counted(t):
+        calls.append(t.shape[0])
+        return net(t)
+
+    ids_cases = (None, np.r_[np.arange(n_rows), np.arange(n_rows)], np.array([1, 20, 40, 1, 47]))
+    for ids in ids_cases:
+        xs = x if ids is None else x[torch.as_tensor(ids)]
+        full_y, full_g = _out_grad(lambda t: blocked(net, t, row_ids=ids), xs)
+        calls.clear()
+        with live_blocks(n_rows, live):
+            y, g = _out_grad(lambda t: blocked(counted, t, row_ids=ids), xs)
+        pos = np.arange(n_rows) if ids is None else ids
+        on = torch.as_tensor(live[pos // BLOCK])
+        assert torch.equal(y[on], full_y[on]) and torch.equal(g[on], full_g[on])
+        assert not y[~on].any() and not g[~on].any()
+        assert all(c == BLOCK for c in calls) and len(calls) < (len(pos) + BLOCK - 1) // BLOCK + 2
+    calls.clear()
+    with live_blocks(n_rows, live):
+        blocked(counted, x[: 2 * BLOCK])  # not this batch's row count: every row computed
+    assert calls == [BLOCK, BLOCK]

@@ -38,7 +38,7 @@ from osrl_arena.env.tasks import get_task
 from osrl_arena.env.threat import SCHEDULES
 from osrl_arena.errors import ArenaError, ConfigError
 
-PRESETS = ("quick", "paper")
+PRESETS = ("quick", "quick-self-trained", "paper")
 #: Episode i of every cell has seed SEED_STRIDE * seed + i; seeds are stored as SQLite's 63-bit integers.
 SEED_STRIDE = 100_000
 MAX_SEED = 2**63 - 1
