@@ -172,3 +172,36 @@ def _blocked(fn: Callable[..., Any], *xs: Any, row_ids: np.ndarray | None = None
     t = torch.as_tensor(target)
     full = [x.new_zeros((n_rows, *x.shape[1:])).index_copy(0, t, x) for x in xs]
     return _blocked(fn, *full)[t]
+
+
+def numerics_fingerprint() -> str:
+    """A short hash of the bits this process's floating point gives for what the agents compute: a 16-row blocked
+    float32 MLP (GEMM, ReLU, tanh) forward and input gradient, as the torch and BLAS configuration of this
+    process (CPU's kernel paths, threads) computes them, and a float64 numpy reduction.
+
+    An episode's last bits depend on this, and through a chaotic task on far more than the last bits, so a
+    figure recorded as a replay (a card's episode played again) is keyed by the fingerprint it was recorded
+    under: two processes with different fingerprints do not replay each other's episodes.
+    """
+    import hashlib
+
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    net = torch.nn.Sequential(
+        torch.nn.Linear(17, 400), torch.nn.ReLU(), torch.nn.Linear(400, 300), torch.nn.ReLU(), torch.nn.Linear(300, 6),
+        torch.nn.Tanh(),
+    )
+    with torch.no_grad():
+        for p in net.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) * 0.1)
+    x = torch.randn(3 * BLOCK, 17, generator=gen).requires_grad_(True)
+    with torch.enable_grad():
+        y = blocked(net, x)
+        (g,) = torch.autograd.grad(y.pow(2).sum(), x)
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(64, 111))
+    h = hashlib.sha256()
+    for a in (y.detach().numpy(), g.numpy(), np.sum(np.square(z), axis=1), z @ z[0]):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]

@@ -24,3 +24,59 @@ def alone_and_batched():
         return alone, play_batch(*agents(), victim, list(seeds), **kw)
 
     return play
+
+
+# ------------------------------------------------------------------ card replays, keyed by numerics
+
+#: Replays of shipped cards' episodes recorded under other numerics than the cards' own (see check_replay).
+REPLAYS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "policies", "replays.json")
+
+
+def _fingerprint() -> str:
+    from osrl_arena.rows import numerics_fingerprint
+
+    return numerics_fingerprint()
+
+
+@pytest.fixture(scope="session")
+def check_replay():
+    """``check(card_name, seed, got, carded)``: a shipped card's episode, played again here, returns what was
+    recorded for it.
+
+    A card's figures were measured on the machine that made it; a chaotic task turns another CPU's last bits
+    into another episode (a sign of a gradient flips, a hopper falls a step sooner). So the expected return is
+    the one ``policies/replays.json`` records for this process's :func:`osrl_arena.rows.numerics_fingerprint`
+    when it records one, else the card's own (the numerics it was made with). ``OSRL_RECORD_REPLAYS=1`` records
+    what this machine gives instead of checking (run with ``-n 0``:
+    ``OSRL_RECORD_REPLAYS=1 python -m pytest -n 0 -k shipped``), to be committed with the fingerprint it names.
+    """
+    import json
+    import math
+
+    fp = _fingerprint()
+    table = json.load(open(REPLAYS)) if os.path.exists(REPLAYS) else {}
+    record = os.environ.get("OSRL_RECORD_REPLAYS") == "1"
+
+    def check(card: str, seed: int, got: float, carded: float) -> None:
+        if record:
+            table.setdefault(fp, {})[card] = {"seed": int(seed), "return": float(got), "carded": float(carded)}
+            with open(REPLAYS, "w") as f:
+                json.dump(dict(sorted(table.items())), f, indent=1, sort_keys=True)
+                f.write("\n")
+            return
+        entry = table.get(fp, {}).get(card)
+        want = carded if entry is None else entry["return"]
+        if entry is not None:
+            assert entry["seed"] == seed and entry["carded"] == carded, (
+                f"{card}: policies/replays.json records seed {entry['seed']} / card figure {entry['carded']}, the "
+                f"card now says seed {seed} / {carded}: record the replay again"
+            )
+        assert math.isclose(got, want, rel_tol=1e-6), (
+            f"{card}: episode seed {seed} returned {got!r}, expected {want!r} "
+            + ("(policies/replays.json, this machine's numerics " if entry is not None else "(the card's figure; ")
+            + f"numerics fingerprint {fp}"
+            + (")" if entry is not None else ": none recorded for it in policies/replays.json. If the card was made "
+               "on another machine, record this one's with OSRL_RECORD_REPLAYS=1 python -m pytest -n 0 -k shipped)")
+        )
+
+    return check

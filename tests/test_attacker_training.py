@@ -8,7 +8,6 @@ ships; the shipped attacker loads through ``make_attacker('learned:...')`` and p
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -156,7 +155,7 @@ SHIPPED = [p for p in sorted(policies_dir().glob("attacker-*.json"))]
 
 
 @pytest.mark.parametrize("card_path", SHIPPED, ids=[p.stem for p in SHIPPED])
-def test_every_shipped_attacker(card_path: Path) -> None:
+def test_every_shipped_attacker(card_path: Path, check_replay) -> None:
     """sha256 as carded, loads untrusted for its victim, beats uniform noise, replays its first episode."""
     import hashlib
 
@@ -176,11 +175,9 @@ def test_every_shipped_attacker(card_path: Path) -> None:
     kw = {"max_episode_steps": card["max_episode_steps"]} if card.get("max_episode_steps") else {}
     arena = ArenaEnv(task=card["task"], eps=card["eps"], attack_rate=card["attack_rate"], schedule=card["schedule"], **kw)
     rec = play_episode(attacker, make_shield(card["shield"], card["victim"]), victim, seed=0, env=arena)
-    # The card's return was recorded on another machine: another BLAS/CPU changes its last bits
-    # (45.59162223872508 vs ...09 on a fresh machine), so within rel 1e-6, not ==. A different policy,
+    # Within rel 1e-6 of what was recorded for these numerics (conftest.check_replay): a different policy,
     # victim, shield or seed moves it by far more.
-    carded = ev["learned"]["returns"][0]
-    assert math.isclose(rec.return_, carded, rel_tol=1e-6), (rec.return_, carded)
+    check_replay(card_path.stem, 0, rec.return_, ev["learned"]["returns"][0])
 
 
 PSRO = sorted(policies_dir().glob("psro-*.json"))
@@ -201,7 +198,7 @@ def _carded(card_path: Path):
 
 
 @pytest.mark.parametrize("card_path", PSRO, ids=[p.stem for p in PSRO])
-def test_every_shipped_psro_best_response(card_path: Path) -> None:
+def test_every_shipped_psro_best_response(card_path: Path, check_replay) -> None:
     """sha256 as carded, loads for its victim, replays its first card episode against its (mixed) defence in
     the card's eps unit. A best response need not beat noise: PSRO ships what the oracle found."""
     from osrl_arena.env import ArenaEnv
@@ -213,7 +210,7 @@ def test_every_shipped_psro_best_response(card_path: Path) -> None:
     arena = ArenaEnv(task=card["task"], **cfg.arena_kwargs(victim))
     rec = play_episode(make_attacker(f"learned:{zip_path}", victim), make_shield(card["shield"], card["victim"]),
                        victim, seed=0, env=arena)
-    assert math.isclose(rec.return_, card["evaluation"]["learned"]["returns"][0], rel_tol=1e-6)
+    check_replay(card_path.stem, 0, rec.return_, card["evaluation"]["learned"]["returns"][0])
     assert rec.attacked_steps == rec.length and rec.detections > 0  # it perturbs, and its defence is in play
 
 
@@ -221,7 +218,7 @@ BEST_RESPONSES = sorted(policies_dir().glob("br-*.json"))
 
 
 @pytest.mark.parametrize("card_path", BEST_RESPONSES, ids=[p.stem for p in BEST_RESPONSES])
-def test_every_shipped_best_response(card_path: Path) -> None:
+def test_every_shipped_best_response(card_path: Path, check_replay) -> None:
     """sha256 as carded (its victim's and its defence's files too), replays a card episode against its defence in
     the card's eps unit (the lowest-return one, the shortest where episodes can end early, as for the shipped
     shields). A best response need not beat noise: it is what the oracle found."""
@@ -235,16 +232,17 @@ def test_every_shipped_best_response(card_path: Path) -> None:
     assert (card["shield_sha256"] == "") == (cfg.shield == "passthrough")  # every other defence has a file
     learned = card["evaluation"]["learned"]
     i = int(np.argmin(learned["returns"]))
-    rec = play_episode(make_attacker(f"learned:{zip_path}", victim), shield, victim, seed=card["evaluation"]["seeds"][i],
+    seed = card["evaluation"]["seeds"][i]
+    rec = play_episode(make_attacker(f"learned:{zip_path}", victim), shield, victim, seed=seed,
                        env=ArenaEnv(task=card["task"], **cfg.arena_kwargs(victim)))
-    assert math.isclose(rec.return_, learned["returns"][i], rel_tol=1e-6)
+    check_replay(card_path.stem, seed, rec.return_, learned["returns"][i])
 
 
 PAAD = sorted(policies_dir().glob("paad-*.json"))
 
 
 @pytest.mark.parametrize("card_path", PAAD, ids=[p.stem for p in PAAD])
-def test_every_shipped_paad_director(card_path: Path) -> None:
+def test_every_shipped_paad_director(card_path: Path, check_replay) -> None:
     """sha256 as carded (its victim's and its shield's dynamics model's too), loads as PA-AD for its victim,
     replays its first card episode against its defence in the card's eps unit."""
     from osrl_arena.attacks.paad import PAAD as PAADAttacker
@@ -259,4 +257,4 @@ def test_every_shipped_paad_director(card_path: Path) -> None:
     attacker = make_attacker(f"learned:{zip_path}", victim)
     assert isinstance(attacker, PAADAttacker) and attacker.steps == card["paad_steps"]
     rec = play_episode(attacker, shield, victim, seed=0, env=ArenaEnv(task=card["task"], **cfg.arena_kwargs(victim)))
-    assert math.isclose(rec.return_, card["evaluation"]["learned"]["returns"][0], rel_tol=1e-6)
+    check_replay(card_path.stem, 0, rec.return_, card["evaluation"]["learned"]["returns"][0])

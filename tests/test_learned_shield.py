@@ -12,7 +12,6 @@ import contextlib
 import hashlib
 import io
 import json
-import math
 import shlex
 from pathlib import Path
 
@@ -213,7 +212,7 @@ SHIPPED = sorted(policies_dir().glob("shield-*.json"))
 
 
 @pytest.mark.parametrize("card_path", SHIPPED, ids=[p.stem for p in SHIPPED])
-def test_every_shipped_shield(card_path: Path) -> None:
+def test_every_shipped_shield(card_path: Path, check_replay) -> None:
     """sha256 as carded (its victim's too), loads as a LearnedShield, replays a card episode under its training
     attacker in the card's eps unit (the lowest-return one: the shortest to replay under a pool of gradient attacks)."""
     from osrl_arena.attacks.registry import calibrate_timed
@@ -232,8 +231,9 @@ def test_every_shipped_shield(card_path: Path) -> None:
     calibrate_timed(attacker, victim, arena.spec)
     learned = card["evaluation"]["learned"]
     i = int(np.argmin(learned["returns"]))
-    rec = play_episode(attacker, shield, victim, seed=card["evaluation"]["seeds"][i], env=arena)
-    assert math.isclose(rec.return_, learned["returns"][i], rel_tol=1e-6)
+    seed = card["evaluation"]["seeds"][i]
+    rec = play_episode(attacker, shield, victim, seed=seed, env=arena)
+    check_replay(card_path.stem, seed, rec.return_, learned["returns"][i])
 
 
 # ------------------------------------------------------------------- its own shield-aware attacker
