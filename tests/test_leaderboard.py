@@ -288,16 +288,24 @@ def test_report_is_written_and_self_contained(episodes, tmp_path):
 
     md, page = write_report(episodes, tmp_path / "rep", reps=100)
     html, text = page.read_text(), md.read_text()
-    srcs = re.findall(r'<img[^>]*\ssrc="([^"]*)"', html)
-    assert len(srcs) == 6 * 2 + 2  # a heatmap and a frontier per (task, eps), a Figure 5 per task
+    scripts = re.findall(r"<script[^>]*>.*?</script>", html, flags=re.S)
+    assert len(scripts) == 3  # the figures' specs (JSON), the Vega bundle, the call that draws them
+    rest = re.sub(r"<script[^>]*>.*?</script>", "", html, flags=re.S)
+    srcs = re.findall(r'<img[^>]*\ssrc="([^"]*)"', rest)
+    assert len(srcs) == 6  # the static frontier per (task, eps); no Figure 5: no cell has 3 attack rates
     assert all(s.startswith("data:image/png;base64,") for s in srcs)
-    rest = re.sub(r'src="data:[^"]*"', "", html)
-    assert "http" not in rest and "<script" not in rest and "<link" not in rest and "url(" not in rest
-    assert html.count("<table") == 6 * 5 + 1
+    rest = re.sub(r'src="data:[^"]*"', "", rest)
+    # Nothing is loaded from elsewhere: no URL, no stylesheet link; the only links go to the PNGs beside the page.
+    assert "http" not in rest and "<link" not in rest and "url(" not in rest
+    assert set(re.findall(r'href="([^"#][^"]*)"', rest)) == {f"figures/{p.name}" for p in (md.parent / "figures").glob("*.png")}
+    assert not re.search(r"""\b(?:src|href)\s*=\s*["']?(?:https?:)?//""", scripts[1])  # the bundle fetches nothing either
+    assert rest.count("<table") == 6 + 6 * 5 + 1  # the summaries, 5 tables per (task, eps), the ladder
     assert "mixes attackers and shields on one scale" in html and "mixes attackers and shields on one scale" in text
     for link in re.findall(r"\]\((figures/[^)]+)\)", text):
         assert (md.parent / link).is_file()
     assert len(list((md.parent / "figures").glob("frontier-*.png"))) == 6
+    summary = pd.read_csv(md.parent / "summary.csv")
+    assert len(summary) == 6 * 3 and set(summary["defender"]) == {"ddpg", "sa-ddpg", "ddpg+osrl"}
 
 
 def _write_db(path, df, table="episodes"):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import difflib
 import re
 import textwrap
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -186,21 +187,78 @@ def _section(df, task, eps, by, attacked, gen, reps, conf, method) -> Section:
 # Tables
 
 
-def section_tables(s: Section, conf: float = 0.95, reps: int = 2000, method: str = "percentile") -> list[Table]:
-    """The formatted tables of one section: matrix, intervals, shields, game, attackers."""
+def summary_frame(s: Section) -> pd.DataFrame:
+    """The answer of one (task, eps), one row per column of its matrix (shield or defender id), best worst case
+    first: ``clean``, ``clean_lo``, ``clean_hi``, ``clean_n`` (the ``"none"`` row's cell: mean, CI, episodes;
+    NaN / 0 without one), ``worst``, ``worst_lo``, ``worst_hi``, ``worst_n``, ``attacker`` (the worst case's,
+    :func:`metrics.worst_case`), ``frontier`` (bool, :func:`metrics.frontier`) and ``weight`` (its weight in the
+    game's equilibrium mixture, NaN without a game)."""
+    iv = s.intervals.set_index(["row", "col"])
+    on_front = M.frontier(s.matrix)["frontier"] if M.NO_ATTACKER in s.matrix.index else pd.Series(dtype=bool)
+    mix = s.game.shield_mix if s.game is not None else pd.Series(dtype=float)
+
+    def cell(row: str, col: str) -> tuple[float, float, float, int]:
+        if (row, col) not in iv.index:
+            return np.nan, np.nan, np.nan, 0
+        r = iv.loc[(row, col)]
+        return float(r["mean"]), float(r["mean_lo"]), float(r["mean_hi"]), int(r["n"])
+
+    rows = [(col, *cell(M.NO_ATTACKER, col), *cell(r.attacker, col)[1:], r.attacker, bool(on_front.get(col, False)),
+             float(mix.get(col, np.nan)), r.worst)
+            for col, r in s.worst.iterrows()]
+    out = pd.DataFrame(rows, columns=[s.by, "clean", "clean_lo", "clean_hi", "clean_n", "worst_lo", "worst_hi",
+                                      "worst_n", "attacker", "frontier", "weight", "worst"]).set_index(s.by)
+    return out[["clean", "clean_lo", "clean_hi", "clean_n", "worst", "worst_lo", "worst_hi", "worst_n", "attacker",
+                "frontier", "weight"]]
+
+
+FAILED_ORACLE_MARK = "\u2020"  # dagger
+
+
+def summary_table(
+    s: Section, conf: float = 0.95, name: Callable[[str], str] = str, failed_oracles: Collection[str] = ()
+) -> Table:
+    """The summary of one (task, eps): each defender's clean return and worst case with their CIs, the attacker
+    of the worst case, frontier membership and equilibrium weight; the game's value and the attackers'
+    equilibrium mixture in the title. ``name`` shows a player id; a worst attacker in ``failed_oracles`` (a
+    learned best response that did not beat the fixed attacks) is marked with a dagger."""
+    pct = f"{conf:.0%}"
+    f = summary_frame(s)
+    title = section_title(s)
+    if s.game is not None:
+        att = s.game.attacker_mix.sort_values(ascending=False, kind="stable")
+        title += (f": game value {_num(s.game.value)}; attackers' equilibrium mixture "
+                  + ", ".join(f"{name(str(a))} {_num(w)}" for a, w in att.items() if w > 0))
+    mark = lambda a: name(a) + (f" {FAILED_ORACLE_MARK}" if a in failed_oracles else "")  # noqa: E731
+    return Table(
+        title,
+        ("rank", s.by, "clean", f"{pct} CI", "worst case", f"{pct} CI", "worst attacker", "n", "frontier", "eq. weight"),
+        tuple(
+            (str(i), name(str(col)), _num(r.clean), _ci(r.clean_lo, r.clean_hi), _num(r.worst), _ci(r.worst_lo, r.worst_hi),
+             mark(r.attacker), str(r.worst_n), "yes" if r.frontier else "", _num(r.weight))
+            for i, (col, r) in enumerate(f.iterrows(), 1)
+        ),
+    )
+
+
+def section_tables(
+    s: Section, conf: float = 0.95, reps: int = 2000, method: str = "percentile", name: Callable[[str], str] = str
+) -> list[Table]:
+    """The formatted tables of one section: matrix, intervals, shields, game, attackers; ``name`` shows a
+    player id (the full id by default)."""
     pct = f"{conf:.0%}"
     col_name = s.by
     tables = [
         Table(
             "Mean normalised return, attacker x " + col_name,
-            (f"attacker \\ {col_name}", *map(str, s.matrix.columns)),
-            tuple((str(a), *(_num(v) for v in row)) for a, row in zip(s.matrix.index, s.matrix.to_numpy())),
+            (f"attacker \\ {col_name}", *(name(str(c)) for c in s.matrix.columns)),
+            tuple((name(str(a)), *(_num(v) for v in row)) for a, row in zip(s.matrix.index, s.matrix.to_numpy())),
         ),
         Table(
             f"Per cell: mean and IQM with {pct} CIs ({method} bootstrap, {reps} resamples)",
             ("attacker", col_name, "n", "mean", f"{pct} CI", "IQM", f"{pct} CI"),
             tuple(
-                (str(r.row), str(r.col), str(r.n), _num(r.mean), _ci(r.mean_lo, r.mean_hi), _num(r.iqm), _ci(r.iqm_lo, r.iqm_hi))
+                (name(str(r.row)), name(str(r.col)), str(r.n), _num(r.mean), _ci(r.mean_lo, r.mean_hi), _num(r.iqm), _ci(r.iqm_lo, r.iqm_hi))
                 for r in s.intervals.itertuples(index=False)
             ),
         ),
@@ -215,16 +273,16 @@ def section_tables(s: Section, conf: float = 0.95, reps: int = 2000, method: str
             f"{col_name} is as good both clean and in the worst case",
             ("rank", col_name, "worst", "worst attacker", "attackers", "clean", "frontier", "eq. weight"),
             tuple(
-                (str(i), str(name), _num(r.worst), r.attacker, str(r.attackers), _num(clean.get(name, np.nan)),
-                 "yes" if on_front.get(name, False) else "", _num(mix.get(name, np.nan)))
-                for i, (name, r) in enumerate(s.worst.iterrows(), 1)
+                (str(i), name(str(col)), _num(r.worst), name(r.attacker), str(r.attackers), _num(clean.get(col, np.nan)),
+                 "yes" if on_front.get(col, False) else "", _num(mix.get(col, np.nan)))
+                for i, (col, r) in enumerate(s.worst.iterrows(), 1)
             ),
         )
     )
     if s.game is not None:
         g = s.game
-        rows = [("shield" if col_name == "shield" else "defender", str(k), _num(w)) for k, w in g.shield_mix.sort_values(ascending=False, kind="stable").items()]
-        rows += [("attacker", str(k), _num(w)) for k, w in g.attacker_mix.sort_values(ascending=False, kind="stable").items()]
+        rows = [("shield" if col_name == "shield" else "defender", name(str(k)), _num(w)) for k, w in g.shield_mix.sort_values(ascending=False, kind="stable").items()]
+        rows += [("attacker", name(str(k)), _num(w)) for k, w in g.attacker_mix.sort_values(ascending=False, kind="stable").items()]
         tables.append(
             Table(
                 f"Zero-sum game, exact LP: value {_num(g.value)} ({col_name} maximises, attacker minimises the "
@@ -237,20 +295,20 @@ def section_tables(s: Section, conf: float = 0.95, reps: int = 2000, method: str
         Table(
             f"Attackers ranked by damage (mean of 1 - normalised return over {col_name}s)",
             ("rank", "attacker", "damage", f"{col_name}s"),
-            tuple((str(i), str(a), _num(r.damage), str(int(r.shields))) for i, (a, r) in enumerate(s.damage.iterrows(), 1)),
+            tuple((str(i), name(str(a)), _num(r.damage), str(int(r.shields))) for i, (a, r) in enumerate(s.damage.iterrows(), 1)),
         )
     )
     return tables
 
 
-def ladder_table(ladder: pd.DataFrame) -> Table:
+def ladder_table(ladder: pd.DataFrame, name: Callable[[str], str] = str) -> Table:
     other = next((r for r in ladder["role"] if r != "attacker"), "shield")
     return Table(
         f"OpenSkill ladder (Plackett-Luce), {LADDER_LABEL}: each attack episode is a match, the {other} wins "
         "if its normalised return > 0.5; ordinal = mu - 3 sigma",
         ("rank", "player", "role", "ordinal", "mu", "sigma", "matches", "wins"),
         tuple(
-            (str(i), str(r.player), r.role, _num(r.ordinal), _num(r.mu), _num(r.sigma), str(r.matches), str(r.wins))
+            (str(i), name(str(r.player)), r.role, _num(r.ordinal), _num(r.mu), _num(r.sigma), str(r.matches), str(r.wins))
             for i, r in zip(ladder.index, ladder.itertuples(index=False))
         ),
     )
