@@ -25,6 +25,7 @@ import pandas as pd
 from osrl_arena.errors import ArenaError
 from osrl_arena.leaderboard.io import load_stores
 from osrl_arena.leaderboard.metrics import frontier, solve_zero_sum
+from osrl_arena.leaderboard.names import defender_name, short_name
 from osrl_arena.leaderboard.paper_table import mean_ci
 
 TITLE = "# Worst case over attackers: each defender against the strongest attacks"
@@ -50,16 +51,6 @@ def _text(c: tuple[float, float, float]) -> str:
     return f"{_fmt(c[0])} [{_fmt(c[1])}, {_fmt(c[2])}]"
 
 
-def policy_label(name: str) -> str:
-    """A learned attacker or shield by its shipped name (``learned:policies/NAME.zip`` -> ``NAME``); others as
-    they are."""
-    return Path(name[len("learned:"):]).stem if name.startswith("learned:") else name
-
-
-def defender_label(victim: str, shield: str) -> str:
-    return victim if shield == "passthrough" else f"{victim} + {policy_label(shield)}"
-
-
 def family(victim: str) -> str:
     """A victim's name without its task suffix (``zhang2020-sa-ddpg-convex-ant`` -> ``zhang2020-sa-ddpg-convex``)."""
     return victim.rsplit("-", 1)[0]
@@ -69,8 +60,8 @@ def task_section(df: pd.DataFrame) -> tuple[list[str], str, dict[str, bool]]:
     """Markdown lines for one (task, eps), the one-line finding, and for each shielded defence (victim
     family + shield) whether its worst case beats every undefended victim's, CIs separated."""
     task, eps, unit = df["task"].iloc[0], float(df["eps"].iloc[0]), df["eps_unit"].iloc[0]
-    df = df.assign(defender=[defender_label(v, s) for v, s in zip(df["victim"], df["shield"])],
-                   attacker=df["attacker"].map(policy_label))
+    df = df.assign(defender=[defender_name(v, s) for v, s in zip(df["victim"], df["shield"])],
+                   attacker=df["attacker"].map(short_name))
     defenders = list(dict.fromkeys(df["defender"]))
     attackers = ["none"] + sorted(a for a in df["attacker"].unique() if a != "none")
     cells = {(d, a): _cell(g["return"].to_numpy()) for (d, a), g in df.groupby(["defender", "attacker"])}
