@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (the report's --reps)")
     args = parser.parse_args(argv)
     dbs = args.db or [DATA / f"{name}.csv.gz" for name in WORST_CASE_STORES]
-    cmd = ["osrl-arena", "report", *(a for d in dbs for a in ("--db", str(d))), "--out", str(args.out),
+    cmd = ["osrl-arena", "report", *(a for d in dbs for a in ("--db", os.path.relpath(d))), "--out", str(args.out),
            "--reps", str(args.reps)]
     start = time.perf_counter()
     done = subprocess.run([sys.executable, "-m", "osrl_arena.cli", *cmd[1:]], capture_output=True, text=True)

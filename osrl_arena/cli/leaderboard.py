@@ -34,7 +34,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "report",
         help="write the leaderboard as Markdown + one self-contained HTML page",
-        description="Write DIR/leaderboard.md, DIR/leaderboard.html (plots inline) and DIR/figures/*.png.",
+        description="Write DIR/leaderboard.html (one file that opens offline: a summary table per task and eps, "
+        "then interactive frontiers and heatmaps, static frontiers), DIR/leaderboard.md and DIR/summary.csv (with "
+        "the full ids) and DIR/figures/*.png.",
     )
     _common(p)
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the report (created if missing)")
