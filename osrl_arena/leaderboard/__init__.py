@@ -1,7 +1,7 @@
 """Leaderboard: pure metrics, rankings, the zero-sum game, ratings, tables and the report.
 
 ``metrics`` holds the pure functions; ``tables`` builds and renders the leaderboard as text; ``report``
-writes Markdown + one self-contained HTML page (it imports matplotlib, so it is not imported here);
+writes Markdown + one self-contained HTML page (it imports matplotlib and Altair, so it is not imported here);
 ``io.load_episodes`` is the one place that reads the results store.
 """
 

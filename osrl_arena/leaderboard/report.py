@@ -268,8 +268,7 @@ def frontier_figure(s: Section, name: Callable[[str], str] = str) -> tuple[Figur
                  + f"\n     {r.worst:.2f} under {abbreviate(name(str(r.attacker)), LEGEND_CHARS - 12)}")
         legend.append(fig.text(0.61, y, lines, fontsize=7.5, va="top", linespacing=1.25,
                                color="black" if r.frontier else "0.35"))
-    fig.canvas.draw()
-    height_px = fig.bbox.height
+    height_px = fig.bbox.height  # the layout is fixed (no constrained layout): the boxes are where savefig draws
     boxes = []
     for t in [*texts, *legend]:
         e = t.get_window_extent(renderer)
@@ -370,9 +369,10 @@ def _html_table(t: Table, cls: str = "", attrs: str = "") -> str:
 
     head = "".join(f"<th{td(j)}>{e(h)}</th>" for j, h in enumerate(t.header))
     body = "".join("<tr>" + "".join(f"<td{td(j)}>{e(c)}</td>" for j, c in enumerate(r)) + "</tr>" for r in t.rows)
+    klass = f' class="{cls}"' if cls else ""
     # The title goes above the table, not in a <caption>, which a narrow table would wrap to its own width.
     return (
-        f'<div class="tbl"><p class="ttl">{e(t.title)}</p>\n<table{f" class={chr(34)}{cls}{chr(34)}" if cls else ""}{attrs}>\n'
+        f'<div class="tbl"><p class="ttl">{e(t.title)}</p>\n<table{klass}{attrs}>\n'
         f"<thead><tr>{head}</tr></thead>\n<tbody>{body}</tbody>\n</table></div>"
     )
 
@@ -549,7 +549,8 @@ def _inline_png(png: bytes) -> bytes:
 def _img(p: _Plot, cls: str = "", attrs: str = "") -> str:
     data = base64.b64encode(_inline_png(p.png)).decode("ascii")
     cap = html.escape(p.caption)
-    return (f'<figure{f" class={chr(34)}{cls}{chr(34)}" if cls else ""}{attrs}><img alt="{cap}" '
+    klass = f' class="{cls}"' if cls else ""
+    return (f'<figure{klass}{attrs}><img alt="{cap}" '
             f'src="data:image/png;base64,{data}"><figcaption>{cap} (static PNG, also '
             f'<a href="figures/{p.name}.png">figures/{p.name}.png</a>)</figcaption></figure>')
 
