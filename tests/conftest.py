@@ -29,7 +29,7 @@ def alone_and_batched():
 # ------------------------------------------------------------------ card replays, keyed by numerics
 
 #: Replays of shipped cards' episodes recorded under other numerics than the cards' own (see check_replay).
-REPLAYS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "policies", "replays.json")
+REPLAYS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "replays.json")
 
 
 def _fingerprint() -> str:
@@ -45,7 +45,7 @@ def check_replay():
 
     A card's figures were measured on the machine that made it; a chaotic task turns another CPU's last bits
     into another episode (a sign of a gradient flips, a hopper falls a step sooner). So the expected return is
-    the one ``policies/replays.json`` records for this process's :func:`osrl_arena.rows.numerics_fingerprint`
+    the one ``tests/data/replays.json`` records for this process's :func:`osrl_arena.rows.numerics_fingerprint`
     when it records one, else the card's own (the numerics it was made with). ``OSRL_RECORD_REPLAYS=1`` records
     what this machine gives instead of checking (run with ``-n 0``:
     ``OSRL_RECORD_REPLAYS=1 python -m pytest -n 0 -k shipped``), to be committed with the fingerprint it names.
@@ -68,14 +68,14 @@ def check_replay():
         want = carded if entry is None else entry["return"]
         if entry is not None:
             assert entry["seed"] == seed and entry["carded"] == carded, (
-                f"{card}: policies/replays.json records seed {entry['seed']} / card figure {entry['carded']}, the "
+                f"{card}: tests/data/replays.json records seed {entry['seed']} / card figure {entry['carded']}, the "
                 f"card now says seed {seed} / {carded}: record the replay again"
             )
         assert math.isclose(got, want, rel_tol=1e-6), (
             f"{card}: episode seed {seed} returned {got!r}, expected {want!r} "
-            + ("(policies/replays.json, this machine's numerics " if entry is not None else "(the card's figure; ")
+            + ("(tests/data/replays.json, this machine's numerics " if entry is not None else "(the card's figure; ")
             + f"numerics fingerprint {fp}"
-            + (")" if entry is not None else ": none recorded for it in policies/replays.json. If the card was made "
+            + (")" if entry is not None else ": none recorded for it in tests/data/replays.json. If the card was made "
                "on another machine, record this one's with OSRL_RECORD_REPLAYS=1 python -m pytest -n 0 -k shipped)")
         )
 

@@ -20,6 +20,7 @@ import pandas as pd
 
 from osrl_arena.errors import ArenaError
 from osrl_arena.leaderboard import metrics as M
+from osrl_arena.leaderboard.names import abbreviate
 
 WIDTH = 100
 LADDER_LABEL = "mixes attackers and shields on one scale"
@@ -348,8 +349,9 @@ def numeric_columns(t: Table) -> list[bool]:
     return [bool(t.rows) and all(_NUMERIC.fullmatch(r[j]) for r in t.rows) for j in range(len(t.header))]
 
 
-def _clip(text: str, n: int = 24) -> str:
-    return text if len(text) <= n else text[: n - 1] + "~"
+def _clip(text: str, n: int = 36) -> str:
+    # The middle goes (names.abbreviate): a defender's victim family and its shield both stay readable.
+    return abbreviate(text, n)
 
 
 def text_table(t: Table, width: int = WIDTH) -> list[str]:
