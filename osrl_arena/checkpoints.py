@@ -87,10 +87,22 @@ def find_checkpoint(ck: Path, legacy_remedy: str) -> dict[str, Any] | None:
     return None
 
 
-def save_state(model: Any, path: Path, extra: dict[str, Any] | None = None) -> None:
-    """Write ``model``'s parameters, optimisers, torch variables and counters to ``path`` (tensors only)."""
+def save_tensor_file(path: Path, obj: Any) -> None:
+    """``torch.save`` of ``obj`` (plain tensors, containers and numbers) to ``path``, atomically."""
     import torch
 
+    _replace(path, lambda fh: torch.save(obj, fh))
+
+
+def load_tensor_file(path: Path, remedy: str) -> Any:
+    """What :func:`save_tensor_file` wrote to ``path``, read with ``torch.load(weights_only=True)``."""
+    from osrl_arena.artifacts import load_tensors
+
+    return load_tensors(path.read_bytes(), str(path), remedy)
+
+
+def save_state(model: Any, path: Path, extra: dict[str, Any] | None = None) -> None:
+    """Write ``model``'s parameters, optimisers, torch variables and counters to ``path`` (tensors only)."""
     _, variables = model._get_torch_save_params()
     state: dict[str, Any] = {
         "format": FORMAT,
@@ -102,15 +114,14 @@ def save_state(model: Any, path: Path, extra: dict[str, Any] | None = None) -> N
         "buffer_size": int(getattr(model, "buffer_size", 0) or 0),
         "extra": dict(extra or {}),
     }
-    _replace(path, lambda fh: torch.save(state, fh))
+    save_tensor_file(path, state)
 
 
 def load_state(path: Path, remedy: str) -> dict[str, Any]:
     """The state :func:`save_state` wrote to ``path``, read with ``torch.load(weights_only=True)``."""
-    from osrl_arena.artifacts import load_tensors
     from osrl_arena.errors import ArtifactError
 
-    state = load_tensors(path.read_bytes(), str(path), remedy)
+    state = load_tensor_file(path, remedy)
     if not isinstance(state, dict) or state.get("format") != FORMAT or not isinstance(state.get("params"), dict):
         raise ArtifactError(f"{path} is not an {FORMAT} state file; {remedy}")
     return state

@@ -270,7 +270,7 @@ def test_train_dynamics_script_smoke(tmp_path, capsys):
     from osrl_arena.cli.dynamics import main
 
     argv = ["--victim", f"constant-{TASK}", "--kind", "linear", "--episodes", "6", "--out", str(tmp_path),
-            "--calibration-episodes", "3", "--detection-episodes", "2", "--max-episode-steps", "30"]
+            "--run", str(tmp_path / "run"), "--calibration-episodes", "3", "--detection-episodes", "2", "--max-episode-steps", "30"]
     assert main(argv) == 0
     card = read_card(tmp_path / f"dyn-constant-{TASK}-linear")
     assert card["command"].startswith("python scripts/train_dynamics.py --victim")
@@ -280,7 +280,7 @@ def test_train_dynamics_script_smoke(tmp_path, capsys):
     assert len(cal["beta"]) == 4 and cal["achieved_fpr"] <= 0.01
     assert [row["eps"] for row in card["detection"]["uniform"]["eps/2"]] == [0.3, 1.5, 5.0]
     load_dynamics(tmp_path / f"dyn-constant-{TASK}-linear")  # hash still valid after the card update
-    assert main(["--victim", "nobody-at-all", "--out", str(tmp_path)]) == 2
+    assert main(["--victim", "nobody-at-all", "--out", str(tmp_path), "--run", str(tmp_path / "r2")]) == 2
     assert "nobody-at-all" in capsys.readouterr().err
 
 
@@ -291,7 +291,7 @@ def test_check_dynamics_reproduces_flags_and_updates_a_card(tmp_path, capsys):
     from osrl_arena.cli.dynamics import main
 
     argv = ["--victim", f"constant-{TASK}", "--kind", "linear", "--episodes", "4", "--out", str(tmp_path),
-            "--calibration-episodes", "2", "--detection-episodes", "2", "--max-episode-steps", "20"]
+            "--run", str(tmp_path / "run"), "--calibration-episodes", "2", "--detection-episodes", "2", "--max-episode-steps", "20"]
     assert main(argv) == 0
     stem = tmp_path / f"dyn-constant-{TASK}-linear"
     js = stem.with_suffix(".json")
@@ -324,6 +324,7 @@ def test_cli_registers_train_dynamics():
 
     args = build_parser().parse_args(["train-dynamics", "--victim", "v", "--kind", "mlp", "--episodes", "3"])
     assert args.kind == "mlp" and args.episodes == 3 and args.seed == 0 and callable(args.run)
+    assert args.run_dir is None  # run() makes it runs/dynamics/v-seed0
 
 
 @pytest.mark.slow

@@ -2,10 +2,17 @@
 
     osrl-arena train-dynamics --victim ddpg-hopper-s0 --kind all --episodes 100 --seed 0
 
-writes ``policies/dyn-<victim>-<kind>.pt`` + ``.json`` for each kind.
+writes ``policies/dyn-<victim>-<kind>.pt`` + ``.json`` for each kind. Killed, the same command resumes: its
+run folder (``--run``, default ``runs/dynamics/<victim>-seed<seed>``) keeps what is done.
 
 The pipeline (:func:`train_dynamics`): collect, split, fit, evaluate, calibrate, write artifact + card, for
 one victim.
+
+Checkpoints, in ``RUN/``: ``config.json`` (a run of other settings is refused), and in ``RUN/checkpoint/`` the
+collected data (``data.npz``, read with ``allow_pickle=False``), and per kind the fit's state after every epoch
+(``KIND/fit.pt``: tensors only, :func:`osrl_arena.dynamics.training.fit`), the calibration and each attacker's
+detection table (JSON), and ``done.json`` naming the written artifact's sha256. A re-run skips what is done and
+continues the fit from its last epoch: the artifacts are bit for bit those of a run never stopped.
 
 One data set (the paper's: victim + random episodes) serves every kind, so ``--kind all`` compares the
 models on the same test episodes. For each kind the card records: data sizes, the exact command, 1-step
@@ -20,6 +27,8 @@ shields to calibrate, attacks for the detection table.
 from __future__ import annotations
 
 import argparse
+import io
+import json
 import os
 import shlex
 import sys
@@ -30,14 +39,14 @@ from typing import Any
 
 import numpy as np
 
-from osrl_arena.artifacts import package_versions
-from osrl_arena.dynamics.artifact import artifact_stem, policies_dir, save_dynamics, update_card
+from osrl_arena.artifacts import package_versions, write_atomically
+from osrl_arena.dynamics.artifact import artifact_stem, policies_dir, read_card, save_dynamics, update_card
 from osrl_arena.dynamics.data import Transitions, paper_dataset, split_episodes
 from osrl_arena.dynamics.evaluation import rmse
 from osrl_arena.dynamics.models import KINDS, DynamicsModel
 from osrl_arena.dynamics.training import FitConfig, fit
 from osrl_arena.env.tasks import TASKS, get_task
-from osrl_arena.errors import ConfigError
+from osrl_arena.errors import ArtifactError, ConfigError
 from osrl_arena.victims.builtin import resolve_victim
 
 
@@ -59,6 +68,8 @@ class TrainDynamicsConfig:
         detection_episodes: episodes per eps for the detection TPR/FPR.
         target_fpr: clean false-positive rate of the calibrated beta.
         max_episode_steps: shorten episodes (smoke tests only).
+        run_dir: the run folder of checkpoints (:func:`train_dynamics`); None: no checkpoints (the command
+            line's default is :func:`default_run_dir`).
     """
 
     victim: str
@@ -77,6 +88,7 @@ class TrainDynamicsConfig:
     detection_episodes: int = 10
     target_fpr: float = 0.01
     max_episode_steps: int | None = None
+    run_dir: str | None = field(default=None, compare=False)
     command: str = field(default="", compare=False)
 
     def __post_init__(self) -> None:
@@ -102,6 +114,83 @@ class TrainDynamicsConfig:
     def fit_config(self) -> FitConfig:
         return FitConfig(hidden=self.hidden, max_epochs=self.max_epochs, patience=self.patience,
                          members=self.members, horizon=self.horizon)
+
+    def settings(self) -> dict[str, Any]:
+        """The fields that make the run what it is (not where it is kept, nor the command that started it)."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()
+                if k not in ("command", "run_dir")}
+
+
+def default_run_dir(victim: str, seed: int) -> Path:
+    """``runs/dynamics/<victim>-seed<seed>`` (a victim given as a path: its file's stem)."""
+    return Path("runs") / "dynamics" / f"{Path(victim).stem if victim.endswith('.zip') else victim}-seed{seed}"
+
+
+class _Run:
+    """The checkpoints of one train-dynamics run in ``folder`` (see the module's docstring); None: none kept."""
+
+    def __init__(self, folder: Path | None, cfg: TrainDynamicsConfig) -> None:
+        self.folder = folder
+        self.ck = None if folder is None else folder / "checkpoint"
+        self.remedy = f"delete {folder} (or pass another --run) to train from the start"
+        if folder is None:
+            return
+        cfg_file = folder / "config.json"
+        mine = json.loads(json.dumps(cfg.settings()))
+        if cfg_file.is_file():
+            try:
+                saved = json.loads(cfg_file.read_text())
+            except ValueError as err:
+                raise ArtifactError(f"{cfg_file} is not valid JSON ({err}); {self.remedy}") from err
+            diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
+            if diff:
+                shown = ", ".join(f"{k}: {saved.get(k)!r} -> {mine.get(k)!r}" for k in diff)
+                raise ConfigError(f"{folder} holds a train-dynamics run with other settings ({shown}); pass another "
+                                  f"--run folder, or delete {folder} to train from the start")
+        folder.mkdir(parents=True, exist_ok=True)
+        write_atomically([(cfg_file, (json.dumps(mine, indent=1) + "\n").encode())])
+
+    def path(self, *parts: str) -> Path | None:
+        return None if self.ck is None else self.ck.joinpath(*parts)
+
+    def read_json(self, *parts: str) -> Any:
+        path = self.path(*parts)
+        if path is None or not path.is_file():
+            return None
+        try:
+            return json.loads(path.read_text())
+        except ValueError as err:
+            raise ArtifactError(f"{path} is not valid JSON ({err}); {self.remedy}") from err
+
+    def write_json(self, value: Any, *parts: str) -> None:
+        path = self.path(*parts)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_atomically([(path, (json.dumps(value, indent=1) + "\n").encode())])
+
+    def data(self, collect: Any) -> tuple[Transitions, bool]:
+        """The run's transitions: read back from ``data.npz``, or collected (and saved); whether they were read."""
+        path = self.path("data.npz")
+        if path is not None and path.is_file():
+            try:
+                with np.load(io.BytesIO(path.read_bytes()), allow_pickle=False) as z:
+                    return Transitions(**{name: z[name] for name in _TRANSITION_ARRAYS}), True
+            except (OSError, ValueError, KeyError, EOFError) as err:
+                first = str(err).splitlines()[0] if str(err) else type(err).__name__
+                raise ArtifactError(f"{path} is not a readable data file (.npz of arrays, no pickles: {first}); "
+                                    f"{self.remedy}") from err
+        data = collect()
+        if path is not None:
+            buf = io.BytesIO()
+            arrays = {name: getattr(data, name) for name in _TRANSITION_ARRAYS}
+            arrays["source"] = np.asarray(arrays["source"], dtype=str)  # unicode, never an object array
+            np.savez(buf, **arrays)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_atomically([(path, buf.getvalue())])
+        return data, False
+
+
+_TRANSITION_ARRAYS = ("obs", "act", "next_obs", "episode", "initial_obs", "source")
 
 
 def detection_attackers(victim: Any) -> dict[str, Any]:
@@ -135,8 +224,10 @@ def _data_summary(data: Transitions, splits: tuple[Transitions, Transitions, Tra
     return {"all": count(data), **{name: count(t) for name, t in zip(("train", "val", "test"), splits)}}
 
 
-def _detection(model: DynamicsModel, victim: Any, task: str, cfg: TrainDynamicsConfig, cal: dict) -> dict:
-    """TPR / clean FPR per attacker, beta rule and paper eps (attack at every step)."""
+def _detection(model: DynamicsModel, victim: Any, task: str, cfg: TrainDynamicsConfig, cal: dict,
+               run: _Run | None = None, kind: str = "") -> dict:
+    """TPR / clean FPR per attacker, beta rule and paper eps (attack at every step); each attacker's table is
+    kept in ``run`` (under ``kind``) and read back from there by a re-run."""
     from osrl_arena.shields.loop import detection_rates
     from osrl_arena.shields.osrl import OSRLShield
 
@@ -145,6 +236,10 @@ def _detection(model: DynamicsModel, victim: Any, task: str, cfg: TrainDynamicsC
     unit = victim_unit(victim)
     out: dict[str, Any] = {}
     for attack_name, attacker in detection_attackers(victim).items():
+        kept = None if run is None else run.read_json(kind, f"detection-{attack_name}.json")
+        if kept is not None:
+            out[attack_name] = kept
+            continue
         table: dict[str, Any] = {}
         # eps/2 as the osrl-paper preset (v2: the first step at beta_first "init-spread"); calibrated as stored.
         for rule, beta, beta_first in (("eps/2", "eps/2", "init-spread"), ("calibrated", beta_cal, beta_first_cal)):
@@ -155,11 +250,20 @@ def _detection(model: DynamicsModel, victim: Any, task: str, cfg: TrainDynamicsC
                 for eps in eps_levels
             ]
         out[attack_name] = table
+        if run is not None:
+            run.write_json(table, kind, f"detection-{attack_name}.json")
     return out
 
 
 def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = print) -> list[Path]:
-    """Run the whole pipeline; returns the card paths written. ``victim`` overrides loading by name."""
+    """Run the whole pipeline; returns the card paths written. ``victim`` overrides loading by name.
+
+    With ``cfg.run_dir``, every stage is checkpointed there and a re-run resumes (module docstring).
+
+    Raises:
+        ConfigError: ``cfg.run_dir`` holds a run of other settings.
+        ArtifactError: a checkpoint there cannot be read (the message says what to delete).
+    """
     from osrl_arena.shields.loop import calibrate_beta
     from osrl_arena.shields.osrl import OSRLShield
     from osrl_arena.shields.presets import calibration_key
@@ -173,35 +277,49 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
     label = cfg.victim
     if "/" in label or "\\" in label or label.endswith(".zip"):  # a path: name the artifact after the victim
         label = str(getattr(victim, "name", "") or Path(label).stem)
+    run = _Run(Path(cfg.run_dir) if cfg.run_dir else None, cfg)
     t0 = time.time()
-    data = paper_dataset(task, victim, cfg.episodes, cfg.random_episodes, cfg.seed,
-                         max_episode_steps=cfg.max_episode_steps)
+    data, kept = run.data(lambda: paper_dataset(task, victim, cfg.episodes, cfg.random_episodes, cfg.seed,
+                                                max_episode_steps=cfg.max_episode_steps))
     splits = split_episodes(data, seed=cfg.seed)
     train, val, test = splits
-    log(f"collected {len(data)} transitions in {data.n_episodes} episodes ({time.time() - t0:.1f}s)")
+    log(f"{'read' if kept else 'collected'} {len(data)} transitions in {data.n_episodes} episodes "
+        f"({time.time() - t0:.1f}s)")
     written = []
     for kind in cfg.kinds:
         t1 = time.time()
-        model, fit_log = fit(kind, train, val, seed=cfg.seed, config=cfg.fit_config())
-        scores = rmse(model, test, horizons=(1, 10), unit=victim_unit(victim))
         stem = artifact_stem(label, kind, out_dir)
+        done = run.read_json(kind, "done.json")
+        if done is not None and stem.with_suffix(".json").is_file() and read_card(stem).get("sha256") == done["sha256"]:
+            log(f"{kind}: done in an earlier run -> {stem}.pt")
+            written.append(stem.with_suffix(".json"))
+            continue
+        fit_file = run.path(kind, "fit.pt")
+        resumed = fit_file is not None and fit_file.is_file()
+        model, fit_log = fit(kind, train, val, seed=cfg.seed, config=cfg.fit_config(), checkpoint=fit_file)
+        scores = rmse(model, test, horizons=(1, 10), unit=victim_unit(victim))
         card = {
             "task": task, "victim": label, "victim_source": cfg.victim, "victim_sha256": getattr(victim, "sha256", None),
             "kind": kind, "seed": cfg.seed,
             "command": cfg.command or shlex.join(sys.argv),
-            "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items() if k != "command"},
-            "fit": {"config": cfg.fit_config().to_dict(), "log": fit_log, "seconds": round(time.time() - t1, 2)},
+            "config": cfg.settings(),
+            "fit": {"config": cfg.fit_config().to_dict(), "log": fit_log, "seconds": round(time.time() - t1, 2),
+                    **({"resumed": True} if resumed else {})},
             "data": _data_summary(data, splits),
             "rmse_test": scores,
             "versions": package_versions(),
         }
         save_dynamics(model, stem, card)
-        shield = OSRLShield(model, "eps/2", "linf", task=task)  # calibrate_beta sets the thresholds
-        cal = calibrate_beta(shield, victim, task, cfg.target_fpr, episodes=cfg.calibration_episodes,
-                             seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
+        cal = run.read_json(kind, "calibration.json")
+        if cal is None:
+            shield = OSRLShield(model, "eps/2", "linf", task=task)  # calibrate_beta sets the thresholds
+            cal = calibrate_beta(shield, victim, task, cfg.target_fpr, episodes=cfg.calibration_episodes,
+                                 seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
+            run.write_json(cal, kind, "calibration.json")
         key = calibration_key("linf", "prediction", "mean", cfg.target_fpr)
-        detection = _detection(model, victim, task, cfg, cal)
+        detection = _detection(model, victim, task, cfg, cal, run, kind)
         update_card(stem, calibration={key: cal}, detection=detection)
+        run.write_json({"sha256": read_card(stem)["sha256"]}, kind, "done.json")
         units = ""
         if "in_units" in scores["h1"]:
             units = (f" (in the card's scale units: 1-step L-inf mean {scores['h1']['in_units']['linf_mean']:.4g}, "
@@ -319,11 +437,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detection-episodes", type=int, default=10, help="episodes per eps for TPR/FPR (default: 10)")
     parser.add_argument("--target-fpr", type=float, default=0.01, help="calibrated beta's clean FPR (default: 0.01)")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="shorten episodes (smoke tests only)")
+    parser.add_argument("--run", dest="run_dir", default=None,
+                        help="run folder of checkpoints; a re-run resumes there (default: runs/dynamics/<victim>-seed<seed>)")
 
 
 def run(args: argparse.Namespace, command: str | None = None) -> int:
     fields = {k: v for k, v in vars(args).items() if k not in ("run", "command")}
     fields["hidden"] = tuple(fields["hidden"])
+    fields["run_dir"] = fields.get("run_dir") or str(default_run_dir(fields["victim"], fields["seed"]))
     command = command or shlex.join(["osrl-arena", *sys.argv[1:]])
     cfg = TrainDynamicsConfig(**fields, command=command)
     for path in train_dynamics(cfg):

@@ -2,15 +2,26 @@
 
 Deterministic for a given seed: all randomness (initial weights, bootstrap resamples, minibatch order)
 comes from one ``torch.Generator``; run with one torch thread (the CLI sets it) for bit-identical results.
+
+Resumable: given a ``checkpoint`` path, :func:`fit` writes its whole state there after every epoch (the model,
+Adam's state, the generator's state, the best weights so far, the early-stopping counters and the finished
+phases' logs), as plain tensors and numbers by ``torch.save``, read back with ``torch.load(weights_only=True)``
+(:func:`osrl_arena.checkpoints.load_tensor_file`). A fit killed at any moment and called again with the same
+data, seed and config continues from the last epoch written and ends with the same weights, bit for bit, as
+one never stopped.
 """
 
 from __future__ import annotations
 
 import copy
 from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
+
+from osrl_arena.checkpoints import load_tensor_file, save_tensor_file
 
 from osrl_arena.dynamics.data import Transitions
 from osrl_arena.dynamics.models import (
@@ -126,6 +137,48 @@ def fit_linear(train: Transitions, val: Transitions) -> LinearDynamics:
     return model
 
 
+#: The format of a fit's checkpoint file.
+FIT_FORMAT = "osrl_arena dynamics fit checkpoint v1"
+
+
+class _FitCheckpoint:
+    """The state of a fit between epochs, in one file (or nowhere when ``path`` is None).
+
+    The file holds one phase's state (``one_step`` or ``multistep``), whether that phase stopped, and the
+    logs of the phases before it. A file of another kind, seed or config is refused: it is another fit.
+    """
+
+    def __init__(self, path: Path | None, identity: dict[str, Any]) -> None:
+        self.path, self.identity = path, identity
+        self.remedy = f"delete {path} to fit this model again from epoch 0"
+        self.state: dict[str, Any] | None = None
+        if path is not None and path.is_file():
+            state = load_tensor_file(path, self.remedy)
+            from osrl_arena.errors import ArtifactError
+
+            if not isinstance(state, dict) or state.get("format") != FIT_FORMAT:
+                raise ArtifactError(f"{path} is not a {FIT_FORMAT!r} file; {self.remedy}")
+            if state.get("identity") != identity:
+                raise ArtifactError(f"{path} holds the fit of {state.get('identity')}, this one is {identity}; "
+                                    f"{self.remedy}")
+            self.state = state
+
+    def resume(self, phase: str) -> dict[str, Any] | None:
+        """The saved state of ``phase``, if the file is at that phase."""
+        return self.state if self.state is not None and self.state["phase"] == phase else None
+
+    def past(self, phase: str) -> dict[str, Any] | None:
+        """The log of ``phase`` if the file is at a later phase (``phase`` finished), else None."""
+        return None if self.state is None else self.state["logs"].get(phase)
+
+    def save(self, phase: str, logs: dict[str, Any], gen: torch.Generator, **state: Any) -> None:
+        if self.path is None:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        save_tensor_file(self.path, {"format": FIT_FORMAT, "identity": self.identity, "phase": phase,
+                                     "logs": logs, "generator": gen.get_state(), **state})
+
+
 def _member_losses(model: MLPDynamics, obs: torch.Tensor, act: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Per-member MSE of the normalised delta: inputs (k, B, .) or (B, .) -> (k,)."""
     pred = model.normalised_delta(obs, act)
@@ -139,7 +192,7 @@ def _snapshot_members(model: MLPDynamics, best: list[torch.Tensor], improved: to
 
 
 def _fit_one_step(model: MLPDynamics, train: Transitions, val: Transitions, cfg: FitConfig,
-                  gen: torch.Generator, bootstrap: bool) -> dict:
+                  gen: torch.Generator, bootstrap: bool, ck: _FitCheckpoint) -> dict:
     """Adam on the normalised-delta MSE, every member on its own minibatches, early stopping per member."""
     obs, act, nxt = _t(train.obs), _t(train.act), _t(train.next_obs)
     target = (nxt - obs - model.delta_mean) / model.delta_std
@@ -154,9 +207,18 @@ def _fit_one_step(model: MLPDynamics, train: Transitions, val: Transitions, cfg:
     best = [p.detach().clone() for p in model.parameters()]
     best_loss = torch.full((k,), float("inf"))
     stale = torch.zeros(k, dtype=torch.long)
-    epochs = 0
-    for epoch in range(cfg.max_epochs):
-        epochs = epoch + 1
+    epochs, stopped = 0, False
+    saved = ck.resume("one_step")
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["opt"])
+        gen.set_state(saved["generator"])
+        best, best_loss, stale = list(saved["best"]), saved["best_loss"], saved["stale"]
+        epochs, stopped = int(saved["epochs"]), bool(saved["stopped"])
+        if bootstrap:
+            resample = saved["resample"]
+    while epochs < cfg.max_epochs and not stopped:
+        epochs += 1
         order = torch.stack([resample[j][torch.randperm(size, generator=gen)] for j in range(k)])
         model.train()
         for start in range(0, size, cfg.batch_size):
@@ -172,8 +234,9 @@ def _fit_one_step(model: MLPDynamics, train: Transitions, val: Transitions, cfg:
         _snapshot_members(model, best, improved)
         best_loss = torch.where(improved, v_loss, best_loss)
         stale = torch.where(improved, torch.zeros_like(stale), stale + 1)
-        if bool((stale >= cfg.patience).all()):
-            break
+        stopped = bool((stale >= cfg.patience).all())
+        ck.save("one_step", {}, gen, model=model.state_dict(), opt=opt.state_dict(), best=best, best_loss=best_loss,
+                stale=stale, epochs=epochs, stopped=stopped, **({"resample": resample} if bootstrap else {}))
     with torch.no_grad():
         for p, b in zip(model.parameters(), best):
             p.copy_(b)
@@ -208,7 +271,7 @@ def _rollout_loss(model: MLPDynamics, obs: torch.Tensor, act: torch.Tensor, nxt:
 
 
 def _fit_multistep(model: MultistepDynamics, train: Transitions, val: Transitions, cfg: FitConfig,
-                   gen: torch.Generator) -> dict:
+                   gen: torch.Generator, ck: _FitCheckpoint, logs: dict[str, Any]) -> dict:
     """Fine-tune through H-step open-loop rollouts; early stopping on the validation rollout loss."""
     obs, act, nxt = _t(train.obs), _t(train.act), _t(train.next_obs)
     starts, mask = rollout_windows(train, model.horizon)
@@ -222,10 +285,18 @@ def _fit_multistep(model: MultistepDynamics, train: Transitions, val: Transition
             return float(_rollout_loss(model, v_obs, v_act, v_nxt, v_starts, v_mask))
 
     opt = torch.optim.Adam(model.parameters(), lr=cfg.multistep_lr, weight_decay=cfg.weight_decay)
-    best_state = copy.deepcopy(model.state_dict())
-    best, stale, epochs = val_loss(), 0, 0
-    for epoch in range(cfg.multistep_epochs):
-        epochs = epoch + 1
+    saved = ck.resume("multistep")
+    if saved is None:
+        best_state = copy.deepcopy(model.state_dict())
+        best, stale, epochs, stopped = val_loss(), 0, 0, False
+    else:
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["opt"])
+        gen.set_state(saved["generator"])
+        best_state, best, stale = saved["best_state"], float(saved["best"]), int(saved["stale"])
+        epochs, stopped = int(saved["epochs"]), bool(saved["stopped"])
+    while epochs < cfg.multistep_epochs and not stopped:
+        epochs += 1
         order = torch.randperm(len(starts), generator=gen)
         for b in range(0, len(order), cfg.batch_size):
             sel = order[b : b + cfg.batch_size]
@@ -239,8 +310,9 @@ def _fit_multistep(model: MultistepDynamics, train: Transitions, val: Transition
             best, stale, best_state = loss_v, 0, copy.deepcopy(model.state_dict())
         else:
             stale += 1
-            if stale >= cfg.patience:
-                break
+            stopped = stale >= cfg.patience
+        ck.save("multistep", logs, gen, model=model.state_dict(), opt=opt.state_dict(), best_state=best_state,
+                best=best, stale=stale, epochs=epochs, stopped=stopped)
     model.load_state_dict(best_state)
     return {"epochs": epochs, "val_rollout_loss": best}
 
@@ -254,11 +326,17 @@ def _set_disagreement_ref(model: EnsembleDynamics, val: Transitions) -> None:
     model.disagreement_ref.copy_(torch.quantile(d, 0.99))
 
 
-def fit(kind: str, train: Transitions, val: Transitions, seed: int = 0, config: FitConfig | None = None
-        ) -> tuple[DynamicsModel, dict]:
+def fit(kind: str, train: Transitions, val: Transitions, seed: int = 0, config: FitConfig | None = None,
+        checkpoint: str | Path | None = None) -> tuple[DynamicsModel, dict]:
     """Fit a model of ``kind`` on ``train``, selecting by ``val``; returns the model and a training log.
 
-    The model is in eval mode. Normalisation statistics come from ``train`` only.
+    The model is in eval mode. Normalisation statistics come from ``train`` only. With ``checkpoint`` (a file
+    path), the fit's state is written there after every epoch and a fit found there is continued (see the
+    module's docstring); the linear model, one least-squares solve, has none.
+
+    Raises:
+        ArtifactError: ``checkpoint`` holds a file that is not a fit checkpoint, or the fit of another kind,
+            seed, config or data size.
     """
     if kind not in KINDS:
         raise ValueError(f"unknown dynamics kind {kind!r}: expected one of {', '.join(KINDS)}")
@@ -268,6 +346,8 @@ def fit(kind: str, train: Transitions, val: Transitions, seed: int = 0, config: 
         return fit_linear(train, val).eval(), {"method": "least squares"}
     gen = torch.Generator().manual_seed(int(seed))
     n, m = train.obs_dim, train.act_dim
+    identity = {"kind": kind, "seed": int(seed), "config": cfg.to_dict(), "train": len(train), "val": len(val)}
+    ck = _FitCheckpoint(None if checkpoint is None else Path(checkpoint), identity)
     model: MLPDynamics
     if kind == "mlp":
         model = MLPDynamics(n, m, cfg.hidden, 1, gen)
@@ -276,11 +356,13 @@ def fit(kind: str, train: Transitions, val: Transitions, seed: int = 0, config: 
     else:
         model = MultistepDynamics(n, m, cfg.hidden, 1, gen, cfg.horizon)
     _set_data_statistics(model, train)
-    log = {"one_step": _fit_one_step(model, train, val, cfg, gen, bootstrap=kind == "ensemble")}
+    log = {"one_step": ck.past("one_step")}
+    if log["one_step"] is None:
+        log["one_step"] = _fit_one_step(model, train, val, cfg, gen, kind == "ensemble", ck)
     if kind == "multistep":
         # Pre-train on 1-step targets, then fine-tune through rollouts: from random weights, H-step
         # backpropagation through an untrained model is unstable (its rollouts diverge).
-        log["multistep"] = _fit_multistep(model, train, val, cfg, gen)
+        log["multistep"] = _fit_multistep(model, train, val, cfg, gen, ck, {"one_step": log["one_step"]})
     model.eval()
     _set_residual_std(model, val if len(val) else train)
     if isinstance(model, EnsembleDynamics):
