@@ -12,6 +12,7 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
+import time
 import tomllib
 
 import pytest
@@ -165,23 +166,38 @@ def test_a_read_only_store_is_read_and_refuses_to_play_before_any_cell(played, t
     assert db.read_bytes() == before
 
 
-def test_two_tournaments_on_one_store_play_each_cell_once(played, tmp_path):
+def test_two_tournaments_on_one_store_share_the_cells_and_play_each_once(played, tmp_path):
+    """Run A (here) writes its first cell, then starts run B (a child) and waits until B has claimed a cell
+    before going on: both runs must play cells, and between them each cell once."""
     cfg = tmp_path / "t.toml"
     cfg.write_text(CONFIG.replace("episodes = 2", "episodes = 4").replace('"uniform"]', '"uniform", "fgsm-action"]')
                    .replace("eps = [0.3]", "eps = [0.3, 1.0]"))
     db = tmp_path / "shared.db"
-    cmd = [sys.executable, "-m", "osrl_arena.cli", "tournament", str(cfg), "--db", str(db), "--workers", "1", "--no-progress"]
-    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    outs = [p.communicate(timeout=600) for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], outs
-    cells = _sql(db, "SELECT cell, COUNT(*) FROM cells GROUP BY cell")
     t = parse(tomllib.loads(cfg.read_text()))
+    cmd = [sys.executable, "-m", "osrl_arena.cli", "tournament", str(cfg), "--db", str(db), "--workers", "1", "--no-progress"]
+    other: list[subprocess.Popen] = []
+
+    def start_b_once_a_has_written(key: str, rows: int) -> None:
+        if other:
+            return
+        other.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        deadline = time.time() + 240
+        # A holds no claim now (its one cell in flight is written): a claim in the store is B's.
+        while not _sql(db, "SELECT COUNT(*) FROM claims")[0][0]:
+            assert other[0].poll() is None and time.time() < deadline, other[0].communicate()
+            time.sleep(0.05)
+
+    summary = run_tournament(t, str(db), workers=1, progress=False, on_cell=start_b_once_a_has_written)
+    out, err = other[0].communicate(timeout=600)
+    assert other[0].returncode == 0, err
+    played_by_b = int(err.split("played ")[1].split(" cells")[0])
+    assert summary["cells_played"] >= 1 and played_by_b >= 1, (summary, err)
+    assert summary["cells_played"] + played_by_b == len(t.cells), (summary, err)
+    assert summary["cells_by_others"] == played_by_b  # A waited for B's cells rather than playing them
+    cells = _sql(db, "SELECT cell, COUNT(*) FROM cells GROUP BY cell")
     assert len(cells) == len(t.cells) and all(n == 1 for _, n in cells), cells
     assert _sql(db, "SELECT COUNT(*) FROM episodes") == [(len(t.cells) * t.episodes,)]
     assert _sql(db, "SELECT COUNT(*) FROM claims") == [(0,)]
-    played_by = [int(err.split("played ")[1].split(" cells")[0]) for _, err in outs]
-    # Between them the two runs played every cell once (how they split it depends on when each started).
-    assert sum(played_by) == len(t.cells), outs
 
 
 def test_a_dead_runs_claim_is_taken_over(played, tmp_path):

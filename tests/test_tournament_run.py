@@ -1,4 +1,4 @@
-"""Tournaments: resumable after SIGKILL, identical rows on the local and Ray backends, export."""
+"""Tournaments: resumable after SIGKILL and SIGTERM, identical rows on the local and Ray backends, export."""
 
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def reference(tmp_path_factory):
     return db, t
 
 
-@pytest.mark.slow  # 35 s; test_the_parent_killed_alone_... covers a SIGKILL and its re-run
+@pytest.mark.slow  # 35 s; tests/test_tournament_promises.py kills a smaller run at seeded random points
 def test_sigkill_at_a_random_point_then_resume_gives_the_uninterrupted_rows(reference, tmp_path):
     ref_db, t = reference
     cfg = tmp_path / "t.toml"
@@ -120,8 +120,8 @@ def _started(db, proc) -> None:
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads process groups from /proc")
-# SIGTERM's variant (25 s) runs by name (-m slow); SIGKILL, the harder case (the workers must notice the
-# parent's death on their own), stays in the default suite.
+# SIGTERM's variant (25 s) runs by name (-m slow; test_sigterm_stops_... below is its default-suite version);
+# SIGKILL, the harder case (the workers must notice the parent's death on their own), stays in the default suite.
 @pytest.mark.parametrize("sig", [pytest.param(signal.SIGTERM, marks=pytest.mark.slow), signal.SIGKILL])
 def test_the_parent_killed_alone_takes_its_workers_with_it(reference, tmp_path, sig):
     """SIGTERM is handled like Ctrl-C (exit 143, one line); after SIGKILL the workers notice within a second."""
@@ -144,7 +144,61 @@ def test_the_parent_killed_alone_takes_its_workers_with_it(reference, tmp_path, 
     pd.testing.assert_frame_equal(_rows(db), _rows(ref_db))
 
 
-@pytest.mark.slow  # 16 s (a local Ray instance); the process pool's rows are checked in the default suite
+#: A child running ``osrl-arena tournament`` (argv: the CLI's arguments) whose first cell, once written, blocks
+#: the parent until a signal comes, so the signal always finds the run under way; it touches argv[0] + ".written".
+BLOCK_AFTER_FIRST_CELL = textwrap.dedent("""
+    import pathlib, sys, time
+    from osrl_arena.cli import main
+    from osrl_arena.tournament.store import Store
+
+    marker, write = pathlib.Path(sys.argv[1] + ".written"), Store.write_cell
+
+    def write_then_block(self, *args, **kwargs):
+        n = write(self, *args, **kwargs)
+        if not marker.exists():
+            marker.touch()
+            time.sleep(300)
+        return n
+
+    Store.write_cell = write_then_block
+    sys.exit(main(sys.argv[2:]))
+""")
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads process groups from /proc")
+def test_sigterm_stops_a_tournament_as_ctrl_c_does_and_the_pool_resumes_it_to_the_serial_rows(tmp_path):
+    """SIGTERM to the parent (as ``kill PID``) mid-run: exit 143 with one line, no traceback, no worker left,
+    the cell written kept; the re-run on the local process pool gives the serial run's rows."""
+    import tomllib
+
+    small = (CONFIG.replace("episodes = 3", "episodes = 2").replace("eps = [0.3, 1.5]", "eps = [0.3]")
+             .replace("attack_rates = [0.5, 1.0]", "attack_rates = [1.0]").replace("= 60", "= 20"))
+    t = parse(tomllib.loads(small))
+    assert len(t.cells) == 6
+    ref_db = tmp_path / "serial.db"
+    run_tournament(t, str(ref_db), workers=1, progress=False)
+    cfg = tmp_path / "t.toml"
+    cfg.write_text(small)
+    db = tmp_path / "term.db"
+    args = ["tournament", str(cfg), "--db", str(db), "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen([sys.executable, "-c", BLOCK_AFTER_FIRST_CELL, str(db), *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 240
+    while not (tmp_path / "term.db.written").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()[1]
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143 and err.strip().splitlines()[-1] == "osrl-arena tournament: terminated", err
+    assert "Traceback" not in err, err
+    assert _gone(proc.pid, within_s=10), f"left running: {_group(proc.pid)}"
+    assert len(_rows(db)) == t.episodes  # the one cell written before the signal
+    summary = run_tournament(t, str(db), workers=2, progress=False)
+    assert summary["cells_played"] == len(t.cells) - 1
+    pd.testing.assert_frame_equal(_rows(db), _rows(ref_db))
+
+
+@pytest.mark.slow  # 16 s (a local Ray instance): slow only; the process pool's rows are checked in the default suite
 def test_ray_backend_gives_the_same_rows(reference, tmp_path):
     pytest.importorskip("ray")
     ref_db, t = reference
@@ -153,7 +207,7 @@ def test_ray_backend_gives_the_same_rows(reference, tmp_path):
     pd.testing.assert_frame_equal(_rows(db), _rows(ref_db))
 
 
-@pytest.mark.slow  # 11 s; the SIGKILL test above plays its rows with the same 2-worker pool and compares them too
+@pytest.mark.slow  # 11 s; test_sigterm_stops_... plays all but one cell on the same 2-worker pool and compares
 def test_local_pool_gives_the_same_rows(reference, tmp_path):
     ref_db, t = reference
     db = tmp_path / "pool.db"
