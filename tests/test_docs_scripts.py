@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-RELEASE = REPO.parent / "shared" / "external" / "SA_DDPG"
 
 
 def _run(script: str, argv: list[str]) -> int:
@@ -34,18 +33,19 @@ def test_sa_ddpg_table_refuses_a_missing_store(tmp_path: Path, capsys):
     assert "not found" in capsys.readouterr().err
 
 
-def test_dynamics_table_lists_every_card(tmp_path: Path):
+def test_dynamics_table_regenerates_the_committed_doc_and_lists_every_card(tmp_path: Path):
     out = tmp_path / "d.md"
     assert _run("dynamics_table.py", ["--out", str(out)]) == 0
     text = out.read_text()
     for card in (REPO / "policies").glob("dyn-*.json"):
         assert f"`{card.stem}`" in text
+    assert text == (REPO / "docs" / "dynamics.md").read_text()  # byte for byte, from the committed cards
 
 
-@pytest.mark.skipif(not RELEASE.is_dir(), reason="the SA_DDPG release is not beside the repo")
-def test_import_sa_ddpg_imports_a_released_agent(tmp_path: Path, monkeypatch):
+def test_import_sa_ddpg_imports_a_released_agent(tmp_path: Path, monkeypatch, shared):
+    release = shared("external/SA_DDPG")  # skips where ../shared is missing, fails under CI=true
     monkeypatch.setenv("OSRL_ARENA_POLICIES", str(tmp_path))
-    argv = [str(RELEASE), "--only", "invertedpendulum", "--kinds", "vanilla-ddpg", "--episodes", "1"]
+    argv = [str(release), "--only", "invertedpendulum", "--kinds", "vanilla-ddpg", "--episodes", "1"]
     assert _run("import_sa_ddpg.py", argv) == 0
     card = json.loads((tmp_path / "zhang2020-ddpg-invertedpendulum.json").read_text())
     shipped = json.loads((REPO / "policies" / "zhang2020-ddpg-invertedpendulum.json").read_text())

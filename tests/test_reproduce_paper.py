@@ -27,7 +27,7 @@ from osrl_arena.leaderboard.paper_table import (
 from osrl_arena.tournament.store import COLUMNS, Store
 
 REPO = Path(__file__).resolve().parents[1]
-PAPER_TEXT = Path("/work/shared/paper/osrl-observation-shielding.txt")
+PAPER_TEXT = "paper/osrl-observation-shielding.txt"  # in ../shared (the conftest's shared fixture)
 TASK = "InvertedPendulum-v5"
 DDPG, SA = "ddpg-invertedpendulum", "sa-ddpg-invertedpendulum"
 
@@ -64,10 +64,9 @@ def test_paper_grid_complete_and_eps_match_task_registry() -> None:
     assert table.loc[("Hopper-v5", 1.0, 0.25), "OSRL"] == 2423.49
 
 
-@pytest.mark.skipif(not PAPER_TEXT.is_file(), reason="the paper's text is not on this machine")
-def test_paper_values_match_the_papers_text_everywhere() -> None:
+def test_paper_values_match_the_papers_text_everywhere(shared) -> None:
     """Every number of Table 1 in the paper's text (rows '0%' .. '100%', tasks in order) is in PAPER."""
-    text = PAPER_TEXT.read_text()
+    text = shared(PAPER_TEXT).read_text()  # skips where ../shared is missing, fails under CI=true
     rows = re.findall(r"(?m)^(\d+)%\t(.*)$", text[text.index("Table 1:") :])
     assert len(rows) == 4 * 5
     for i, (pct, rest) in enumerate(rows):
