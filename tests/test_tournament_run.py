@@ -231,7 +231,18 @@ def test_rows_have_every_coordinate_and_export(reference, tmp_path):
     from osrl_arena.leaderboard.io import load_episodes
 
     again = load_episodes(tmp_path / "rows.csv")  # the committed results files beside docs/ tables
-    assert sorted(again["return"]) == sorted(load_episodes(ref_db)["return"]) and len(again.columns) == len(df.columns)
+    assert sorted(again["return"]) == sorted(load_episodes(ref_db)["return"])
+    # The export adds one column: each row's cell's wall seconds, the store's cells table's figure.
+    assert list(again.columns) == [*df.columns, "cell_wall_s"]
+    walls = dict(Store(ref_db).conn.execute("SELECT cell, wall_s FROM cells").fetchall())
+    assert len(walls) == len(t.cells) and all(w > 0 for w in walls.values())
+    per_cell = again.groupby(["attacker", "shield", "eps", "attack_rate"])["cell_wall_s"]
+    assert (per_cell.nunique() == 1).all()  # one figure a cell, on each of its rows
+    assert sorted(per_cell.first()) == pytest.approx(sorted(walls.values()), rel=1e-12)
+    import json
+
+    rows = json.loads((tmp_path / "rows.json").read_text())
+    assert all(r["cell_wall_s"] > 0 for r in rows)
 
 
 def test_a_changed_seed_or_victim_never_reuses_the_old_rows(reference, tmp_path):

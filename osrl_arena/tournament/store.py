@@ -2,7 +2,9 @@
 
 A cell's episodes are written in one transaction, so a kill at any point loses at most the cell being
 played, never a row already written. Rows hold nothing that varies between runs (timings live in the
-``cells`` table), so the same config and seeds give the same rows on any backend.
+``cells`` table), so the same config and seeds give the same rows on any backend. An export
+(:func:`export`) adds the timing to each row: ``cell_wall_s``, the wall seconds its cell took to play (summed
+over the runs that played parts of it), so a time quoted from a tournament is read off its committed rows.
 
 A store is a file this package created: it carries a marker table (``osrl_arena_store``, with the schema
 version) and anything else is refused rather than written into. Rows are unique by their coordinates (a
@@ -252,8 +254,28 @@ class Store:
         order = ", ".join(f'"{c}"' for c in KEY)
         return pd.read_sql_query(f"{query} ORDER BY {order}", self.conn, params=args)
 
+    def cell_wall_s(self) -> dict[tuple[str, str], float]:
+        """(tournament, cell key) -> the wall seconds spent playing the cell (every write of it summed)."""
+        rows = self.conn.execute("SELECT tournament, cell, SUM(wall_s) FROM cells GROUP BY tournament, cell").fetchall()
+        return {(t, c): float(w) for t, c, w in rows if w is not None}
+
     def close(self) -> None:
         self.conn.close()
+
+
+#: The column an export adds to the rows: the wall seconds of the row's cell (the ``cells`` table's).
+WALL_COLUMN = "cell_wall_s"
+
+
+def with_cell_wall_s(df: pd.DataFrame, walls: dict[tuple[str, str], float]) -> pd.DataFrame:
+    """``df`` (episode rows) with :data:`WALL_COLUMN`: each row's cell's wall seconds (NaN where not recorded)."""
+    from osrl_arena.tournament.config import Cell
+
+    coords = [f for f in Cell.__dataclass_fields__]
+    keys = [Cell(**{f: (0 if f == "max_episode_steps" and pd.isna(v) else v) for f, v in zip(coords, values)}).key
+            for values in df[coords].itertuples(index=False, name=None)]
+    wall = [walls.get((t, k), float("nan")) for t, k in zip(df["tournament"], keys)]
+    return df.assign(**{WALL_COLUMN: wall})
 
 
 def _can_write(path: Path) -> bool:
@@ -297,7 +319,8 @@ def _cast(v: Any) -> Any:
 
 
 def export(db: str | Path, out: str | Path) -> Path:
-    """Write the store's episodes to ``out``: .csv, .parquet or .json by its suffix."""
+    """Write the store's episodes to ``out``: .csv, .parquet or .json by its suffix, each row with its cell's
+    wall seconds (:data:`WALL_COLUMN`)."""
     out = Path(out)
     suffix = ".csv" if out.name.lower().endswith(".csv.gz") else out.suffix.lower()
     if suffix not in (".csv", ".parquet", ".json"):
@@ -306,7 +329,7 @@ def export(db: str | Path, out: str | Path) -> Path:
         raise ArenaError(f"--db {db} does not exist; run a tournament first")
     store = Store(db, readonly=True)
     try:
-        df = store.episodes()
+        df = with_cell_wall_s(store.episodes(), store.cell_wall_s())
     finally:
         store.close()
     out.parent.mkdir(parents=True, exist_ok=True)
