@@ -17,8 +17,10 @@ MACHINE_PATH = re.compile(r"^(/(work|home|Users|root|mnt|opt|srv|data|shared)\b|
 
 def test_a_missing_reference_file_fails_under_ci_naming_the_path(shared, tmp_path, monkeypatch):
     monkeypatch.setenv("CI", "true")
-    with pytest.raises(pytest.fail.Exception, match=r"reference file \.\./shared/paper/gone\.txt is missing \(.*gone\.txt\)"):
+    with pytest.raises(BaseException) as raised:  # a skip must not pass for this test's own skip
         shared("paper/gone.txt", root=tmp_path)
+    assert raised.type is pytest.fail.Exception, raised
+    assert re.search(r"reference file \.\./shared/paper/gone\.txt is missing \(.*gone\.txt\)", str(raised.value))
     (tmp_path / "paper").mkdir()
     (tmp_path / "paper" / "here.txt").write_text("x")
     assert shared("paper/here.txt", root=tmp_path).read_text() == "x"
@@ -26,8 +28,10 @@ def test_a_missing_reference_file_fails_under_ci_naming_the_path(shared, tmp_pat
 
 def test_a_missing_reference_file_skips_outside_ci_naming_the_path(shared, tmp_path, monkeypatch):
     monkeypatch.delenv("CI", raising=False)
-    with pytest.raises(pytest.skip.Exception, match=r"\.\./shared/paper/gone\.txt is not beside the repository"):
+    with pytest.raises(BaseException) as raised:
         shared("paper/gone.txt", root=tmp_path)
+    assert raised.type is pytest.skip.Exception, raised
+    assert "../shared/paper/gone.txt is not beside the repository" in str(raised.value)
 
 
 def test_no_test_names_an_absolute_path_of_a_machine():
