@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from osrl_arena.tournament import store as store_mod
 from osrl_arena.tournament.config import parse
 from osrl_arena.tournament.runner import run_tournament
 from osrl_arena.tournament.store import Store
@@ -154,3 +155,51 @@ def test_a_sigkill_at_a_random_point_keeps_the_cells_written_and_the_rerun_gives
         where = f"killed before statement {kill_at} of {len(sql)} ({name}; OSRL_ARENA_KILL_SEED={seed})"
         committed = sum(c <= kill_at - 2 for _, c in writes)
         _kill_and_resume(tiny, tmp_path / f"{name}.db", kill_at, committed, where)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="kills a forked child at each statement")
+def test_a_store_killed_while_it_is_created_opens_again_at_every_statement(tmp_path, monkeypatch):
+    """A kill while the tables are being made (a tournament's first moment) must not leave a file the store
+    then refuses as another program's: the schema is one transaction."""
+    seen: list[str] = []
+    connect = Store._connect
+
+    def traced(self, target, uri=False):
+        conn = connect(self, target, uri)
+        conn.set_trace_callback(seen.append)
+        return conn
+
+    monkeypatch.setattr(Store, "_connect", traced)
+    Store(tmp_path / "count.db").close()
+    monkeypatch.undo()
+    assert len(seen) >= 5, seen
+    for kill_at in range(1, len(seen) + 1):
+        db = tmp_path / f"k{kill_at}.db"
+        pid = os.fork()
+        if pid == 0:  # the child: make the store, SIGKILLed before its statement kill_at
+            try:
+                count = [0]
+
+                def killer(sql, count=count):
+                    count[0] += 1
+                    if count[0] == kill_at:
+                        os.kill(os.getpid(), signal.SIGKILL)
+
+                def child_connect(self, target, uri=False):
+                    conn = connect(self, target, uri)
+                    conn.set_trace_callback(killer)
+                    return conn
+
+                Store._connect = child_connect
+                Store(db).close()
+            finally:
+                os._exit(0)
+        _, status = os.waitpid(pid, 0)
+        assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, (kill_at, status)
+        store = Store(db)  # opens, whatever the kill left
+        try:
+            assert store.done_episodes("promises") == {}
+            tables = {r[0] for r in store.conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            assert {"episodes", "cells", "claims", store_mod.MARKER} <= tables, (kill_at, seen[kill_at - 1], tables)
+        finally:
+            store.close()

@@ -145,6 +145,9 @@ class Store:
 
     def _create(self, fresh: bool) -> None:
         with self.conn:
+            # One transaction for the whole schema (sqlite3 would run each CREATE on its own): a store killed
+            # while it was being made holds all of its tables or none, and opens again.
+            self.conn.execute("BEGIN IMMEDIATE")
             if fresh:  # key columns NOT NULL: SQLite stores a NaN as NULL, which a primary key would let repeat
                 cols = ", ".join(f'"{c}" {t}' + (" NOT NULL" if c in KEY else "") for c, t in COLUMNS)
                 key = ", ".join(f'"{c}"' for c in KEY)
