@@ -1,14 +1,14 @@
-"""The store's promises in the default suite, on a tiny tournament: a kill at a random point of the run (even
-inside a cell's transaction) keeps every cell written and a re-run gives the uninterrupted rows; SIGTERM stops a
-tournament as Ctrl-C does; the local process pool gives the serial rows.
+"""The store's promise "killed at any point, every cell written is kept and a re-run plays only what is missing",
+in the default suite, on a tiny tournament: SIGKILL at seeded random SQL statements of a run (one inside a cell's
+write transaction) and at every statement of the store's creation.
 
-The slow variants in ``test_tournament_run.py`` do the same on a larger grid (and Ray's rows, which need a
-local Ray instance: slow only).
+SIGTERM mid-run and the local pool's rows are in ``test_tournament_run.py`` (``test_sigterm_stops_...``), two
+runs sharing a store in ``test_store_trust.py``; the slow variants there play a larger grid (and Ray's rows,
+which need a local Ray instance, are slow only).
 """
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
