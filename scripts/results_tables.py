@@ -2,7 +2,7 @@
 
     python scripts/results_tables.py --out docs/results.md
 
-Nothing in the page is typed: the quick preset's attacker x shield matrix comes from its result rows
+Nothing in the page is typed: the quick preset's attacker x defender matrix comes from its result rows
 (``docs/data/quick.csv.gz``, ``osrl-arena export`` of ``osrl-arena tournament --preset quick``), the victims'
 clean returns and the learned attackers' evaluations from their cards in ``policies/``.
 """
@@ -35,11 +35,11 @@ def quick_section(rows_path: Path) -> list[str]:
     df = load_episodes(rows_path)
     out = []
     for (task, eps), cell in df.groupby(["task", "eps"]):
-        m = matrix(df, task, eps)
+        m = matrix(df, task, eps, by="defender")
         rates = ", ".join(f"{r:g}" for r in sorted(set(cell["attack_rate"]) - {0.0}))
         out += [f"Mean normalised return (1 = the unattacked victim without a shield), {task}, eps {eps:g}, "
                 f"attack rates {rates} pooled, {cell['episode'].nunique()} seeded episodes each:", "",
-                "| attacker \\ shield | " + " | ".join(m.columns) + " |",
+                "| attacker \\ defender | " + " | ".join(m.columns) + " |",
                 "|---|" + "---:|" * len(m.columns)]
         out += [f"| {a} | " + " | ".join(f"{v:.2f}" for v in m.loc[a]) + " |" for a in m.index]
         out.append("")
