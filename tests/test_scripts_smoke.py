@@ -83,6 +83,26 @@ def test_bench_tiny_run():
     assert "batched engine (2 envs)" in done.stdout and "targets:" in done.stdout
 
 
+@pytest.mark.slow  # a 25-cell block of one-episode cells; its --help runs in the default suite
+def test_bench_grid_tiny_run():
+    done = _run("benchmarks/bench_grid.py", "--tasks", "InvertedPendulum-v5", "--episodes", "1")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "InvertedPendulum-v5" in done.stdout and "x" in done.stdout.splitlines()[-1]
+
+
+def test_compare_rows_finds_equal_and_changed_episodes(tmp_path):
+    import pandas as pd
+
+    same = _run("scripts/compare_rows.py", "docs/data/quick.csv.gz", "docs/data/quick.csv.gz")
+    assert same.returncode == 0 and " 0 differ" in same.stdout, same.stdout + same.stderr
+    rows = pd.read_csv(REPO / "docs" / "data" / "quick.csv.gz")
+    rows.loc[3, "return"] += 1e-9  # one episode's return, one rounding step or so away
+    changed = tmp_path / "changed.csv"
+    rows.to_csv(changed, index=False)
+    diff = _run("scripts/compare_rows.py", str(changed), "docs/data/quick.csv.gz")
+    assert diff.returncode == 1 and " 1 differ" in diff.stdout, diff.stdout + diff.stderr
+
+
 def test_bench_arena_tiny_run():
     done = _run("benchmarks/bench_arena.py", "--chunk", "100", "--pairs", "3")
     assert done.returncode == 0, done.stderr[-2000:]
