@@ -92,6 +92,12 @@ def place(row_ids: np.ndarray) -> tuple[np.ndarray, int]:
     ids = np.asarray(row_ids, dtype=np.int64)
     if ids.ndim != 1 or (len(ids) and ids.min() < 0):
         raise ValueError(f"row_ids must be a 1-D array of non-negative row positions, got {row_ids!r}")
+    if len(ids) and (len(ids) == 1 or bool(np.all(ids[1:] > ids[:-1]))):
+        # Increasing ids (the usual case: some rows of the batch, in order): no repeats, so each used block of
+        # the batch is one block here, in order; the same answer as below without its sort.
+        blocks = ids // BLOCK
+        dense = np.concatenate([[0], np.cumsum(blocks[1:] != blocks[:-1])])
+        return dense * BLOCK + ids % BLOCK, (int(dense[-1]) + 1) * BLOCK
     key = occurrence(ids) * (int(ids.max()) // BLOCK + 1) + ids // BLOCK
     _, block = np.unique(key, return_inverse=True)
     return block.reshape(-1) * BLOCK + ids % BLOCK, (int(block.max()) + 1) * BLOCK
