@@ -73,10 +73,11 @@ def read_artifact_bytes(path: Path, what: str = "artifact", cap: int | None = No
 
 
 def _refused_global(message: str) -> str:
-    """``io.open`` from torch's "Unsupported global: GLOBAL io.open was not ..." (or "" if it names none)."""
+    """``io.open`` from torch's "Unsupported global: GLOBAL io.open was not ..." or "Trying to load unsupported
+    GLOBAL posix.system whose module posix is blocked" (or "" if it names none)."""
     import re
 
-    found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", message)
+    found = re.search(r"unsupported global(?:: GLOBAL)? ([\w.]+)", message, re.IGNORECASE)
     return found.group(1) if found else ""
 
 

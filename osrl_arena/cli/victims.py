@@ -309,24 +309,27 @@ def register(subparsers: Any) -> None:
     ev.set_defaults(run=run_evaluate)
 
     imp = subparsers.add_parser(
-        "import-victim", help="ship a released SA_DDPG / DeepRL agent (a plain state dict) as a victim",
+        "import-victim", help="ship a released SA_DDPG agent or PPO-family (WocaR-PPO, SA-PPO, ATLA) agent as a victim",
         description=(
-            "Copy a released model_best.model (SA_DDPG, Zhang et al. 2020) into policies/NAME.model, byte for byte, "
-            "with a card: origin and sha256, kind, task and layout, SA_DDPG's per-feature state_std (eps_unit "
-            "'scale') and the clean return over seeded episodes. Nothing is unpickled."
+            "Copy a released agent into policies/NAME.model, byte for byte, with a card: origin and sha256, task and "
+            "layout, the per-feature eps unit (eps_unit 'scale') and the clean return over seeded episodes. The format "
+            "is recognised by content: SA_DDPG's model_best.model (a plain state dict; needs --config and --kind) or a "
+            "PPO-family .model (read with an allowlist of inert globals; --config optional). Nothing pickled is run."
         ),
     )
-    imp.add_argument("model", type=Path, help="the released model_best.model")
-    imp.add_argument("--config", type=Path, required=True, help="its SA_DDPG config JSON (config/<Task>_vanilla.json, ...)")
+    imp.add_argument("model", type=Path, help="the released model_best.model (SA_DDPG) or <task>.model (PPO family)")
+    imp.add_argument("--config", type=Path, help="its config JSON: SA_DDPG's config/<Task>_vanilla.json, ... (required "
+                     "there), or the PPO family's config_<task>_<mode>.json (optional: records the trained eps)")
     imp.add_argument("--name", required=True, help="victim name, e.g. zhang2020-ddpg-hopper")
     imp.add_argument("--task", required=True, help="arena task: Hopper-v5, or a layout variant such as sa_ddpg/Ant-v5")
-    imp.add_argument("--kind", required=True, choices=["vanilla", "sa-ddpg-convex", "sa-ddpg-sgld"])
+    imp.add_argument("--kind", choices=["vanilla", "sa-ddpg-convex", "sa-ddpg-sgld"], help="SA_DDPG's agents only: which release")
     imp.add_argument("--sarsa", type=Path, help="its released robust-Sarsa critic (model_best.model_sarsa_...)")
     imp.add_argument("--repository", default="", help="where the file comes from, e.g. huanzhang12/SA_DDPG")
     imp.add_argument("--commit", default="", help="the repository's commit")
     imp.add_argument("--root", type=Path, help="the repository's checkout, to record paths relative to it")
     imp.add_argument("--license", type=Path, help="the licence file to keep beside the copies")
     imp.add_argument("--episodes", type=int, default=50, help="clean episodes, seeds 0..episodes-1 (default: 50)")
+    imp.add_argument("--notes", default="", help="PPO-family agents: free text for the card (e.g. the published figures)")
     imp.add_argument("--policies", type=Path, help="destination folder (default: $OSRL_ARENA_POLICIES or policies/)")
     imp.add_argument("--overwrite", action="store_true", help="replace a victim of the same name")
     imp.set_defaults(run=run_import)
@@ -343,13 +346,38 @@ def run_import(args: argparse.Namespace) -> int:
     """``import-victim``: a released DeepRL state dict into ``policies/`` with its card."""
     import sys
 
-    from osrl_arena.victims.deeprl import import_victim
+    from osrl_arena.artifacts import read_artifact_bytes
+    from osrl_arena.victims.deeprl import import_victim, is_ppo_family
 
     origin = {"repository": args.repository, "commit": args.commit}
+    command = shlex.join(["osrl-arena", *sys.argv[1:]]) if sys.argv[1:2] == ["import-victim"] else ""
+    if is_ppo_family(read_artifact_bytes(args.model, "released agent")):
+        from osrl_arena.victims.ppo_family import import_ppo_victim
+
+        if args.kind is not None or args.sarsa is not None:
+            raise ValueError(f"{args.model} is a PPO-family agent: --kind and --sarsa are for SA_DDPG's agents; drop them")
+        card_path = import_ppo_victim(
+            args.model, args.name, args.task, config=args.config, origin=origin, root=args.root,
+            license_file=args.license, episodes=args.episodes, policies=args.policies, overwrite=args.overwrite,
+            command=command, notes=args.notes,
+        )
+        card = json.loads(card_path.read_text())
+        nat = card["natural_return"]
+        print(
+            f"imported {card['name']} ({card['kind']}, {card['policy']} policy, {card['task']}): "
+            f"{card_path.with_suffix('.model')}, clean return {nat['mean']:.1f} ± {nat['std']:.1f} over "
+            f"{nat['episodes']} episodes; card {card_path}"
+        )
+        return 0
+    if args.config is None or args.kind is None:
+        raise ValueError(
+            f"{args.model} is not a PPO-family agent, so it is read as SA_DDPG's state dict, which needs --config and "
+            "--kind (e.g. --config config/Hopper_vanilla.json --kind vanilla)"
+        )
     card_path = import_victim(
         args.model, args.config, args.name, args.task, args.kind, sarsa=args.sarsa, origin=origin, root=args.root,
         license_file=args.license, episodes=args.episodes, policies=args.policies, overwrite=args.overwrite,
-        command=shlex.join(["osrl-arena", *sys.argv[1:]]) if sys.argv[1:2] == ["import-victim"] else "",
+        command=command,
     )
     card = json.loads(card_path.read_text())
     nat = card["natural_return"]

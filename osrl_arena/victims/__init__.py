@@ -13,6 +13,8 @@ name                   what
 ``evaluate_victim``    natural returns over seeded episodes (reproduces the card)
 ``policies_dir``       where shipped victims live (``$OSRL_ARENA_POLICIES`` or ``policies/``)
 ``import_victim``      a released SA_DDPG / DeepRL state dict -> ``policies/NAME.model`` + card
+``import_ppo_victim``  a released PPO-family agent (WocaR-PPO, SA-PPO, ATLA; MLP or LSTM) -> the same, read with
+                       an allowlist of inert globals (:mod:`osrl_arena.victims.ppo_family`)
 ``load_sarsa_critic``  the robust-Sarsa Q named on a victim's card (for the ``rs`` attacks)
 ``train_sarsa``        train (or resume) such a critic (``osrl-arena train-sarsa``)
 =====================  ======================================================================
@@ -26,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from osrl_arena.victims.builtin import BUILTIN_VICTIMS, resolve_victim
     from osrl_arena.victims.deeprl import import_victim, load_sarsa_critic
+    from osrl_arena.victims.ppo_family import import_ppo_victim
     from osrl_arena.victims.sarsa import train_sarsa
     from osrl_arena.victims.sb3 import (
         ALGOS,
@@ -47,6 +50,7 @@ _LAZY = {
     "resolve_victim": "osrl_arena.victims.builtin",
     "import_victim": "osrl_arena.victims.deeprl",
     "load_sarsa_critic": "osrl_arena.victims.deeprl",
+    "import_ppo_victim": "osrl_arena.victims.ppo_family",
     "train_sarsa": "osrl_arena.victims.sarsa",
 }
 _LAZY |= {

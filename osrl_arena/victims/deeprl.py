@@ -54,7 +54,7 @@ KINDS = {"vanilla": "ddpg", "sa-ddpg-convex": "sa-ddpg", "sa-ddpg-sgld": "sa-ddp
 SUFFIX = ".model"
 SARSA_SUFFIX = ".sarsa.model"
 _LAYERS = (0, 2, 4)
-_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _CARD_FORMAT = "osrl_arena victim card v1"
 _SARSA_NAME = re.compile(r"model_sarsa_(?P<start>[^_]+)_(?P<end>[^_]+)_(?P<steps>[^_]+)_(?P<start_step>[^_]+)_(?P<reg>[^_]+)$")
 
@@ -142,6 +142,13 @@ def _sha256(raw: bytes) -> str:
     return hashlib.sha256(raw).hexdigest()
 
 
+def is_ppo_family(raw: bytes) -> bool:
+    """Whether ``raw`` is a PPO-family agent (:func:`osrl_arena.victims.ppo_family.is_ppo_family`)."""
+    from osrl_arena.victims.ppo_family import is_ppo_family as sniff
+
+    return sniff(raw)
+
+
 def _read(path: Path) -> bytes:
     return read_artifact_bytes(path, "DeepRL state dict")
 
@@ -151,6 +158,10 @@ def load_deeprl_victim(path: Path, card: dict[str, Any], task: str | None, trust
     from osrl_arena.victims.sb3 import SB3Victim, _task_spaces
 
     raw = _read(path)
+    if card.get("artifact") == "ppo-family" or (not card and is_ppo_family(raw)):
+        from osrl_arena.victims.ppo_family import load_ppo_victim  # WocaR-PPO and its family (not state dicts)
+
+        return load_ppo_victim(path, card, task, trust)
     sha = _sha256(raw)
     if not card and not trust:
         raise ArtifactError(
@@ -177,9 +188,15 @@ def load_deeprl_victim(path: Path, card: dict[str, Any], task: str | None, trust
 
 def check_fits(path: Path, state: Mapping[str, torch.Tensor], task: str, obs_shape: tuple, act_shape: tuple, card_task: Any = None) -> None:
     """Refuse (one line) a network whose sizes do not fit ``task``, naming the layout variant that fits."""
+    n, m = state["fc_action.0.weight"].shape[1], state["fc_action.4.weight"].shape[0]
+    check_sizes(path, n, m, task, obs_shape, act_shape, card_task)
+
+
+def check_sizes(path: Path, n: int, m: int, task: str, obs_shape: tuple, act_shape: tuple, card_task: Any = None) -> None:
+    """Refuse (one line) a policy from ``n`` observations to ``m`` actions that does not fit ``task``, naming the
+    layout variant of the same physics that fits (e.g. ``sa_ddpg/Ant-v5`` for Ant-v2's 111 features)."""
     from osrl_arena.env.tasks import TASKS
 
-    n, m = state["fc_action.0.weight"].shape[1], state["fc_action.4.weight"].shape[0]
     if (n,) == tuple(obs_shape) and (m,) == tuple(act_shape):
         return
     base = TASKS[task].base_task if task in TASKS else task
@@ -284,8 +301,8 @@ def import_victim(
     from osrl_arena.env.tasks import get_task
     from osrl_arena.victims.sb3 import _task_spaces, natural_return_entry, natural_returns
 
-    if not _NAME_RE.match(name):
-        raise ArtifactError(f"name must match {_NAME_RE.pattern} (e.g. zhang2020-ddpg-hopper), got {name!r}")
+    if not NAME_RE.match(name):
+        raise ArtifactError(f"name must match {NAME_RE.pattern} (e.g. zhang2020-ddpg-hopper), got {name!r}")
     if kind not in KINDS:
         raise ArtifactError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
     if episodes < 1:
@@ -315,7 +332,7 @@ def import_victim(
             "file": sarsa_out.name,
             "sha256": _sha256(sarsa_raw),
             "settings": sarsa_settings(sarsa_path.name),
-            "origin_path": _origin_path(root, sarsa_path),
+            "origin_path": origin_path(root, sarsa_path),
         }
         files.append((sarsa_out, sarsa_raw))
     actor, critic = build_networks(state, np.asarray(low), np.asarray(high))
@@ -353,11 +370,19 @@ def import_victim(
         "action_high": [float(x) for x in high],
         "sha256": _sha256(raw),
         "model_bytes": len(raw),
-        "origin": {**dict(origin or {}), "path": _origin_path(root, src), "sha256": _sha256(raw)},
+        "origin": {**dict(origin or {}), "path": origin_path(root, src), "sha256": _sha256(raw)},
         "command": command,
         "versions": package_versions(("torch", "gymnasium", "mujoco", "numpy")),
         "source": str((origin or {}).get("repository") or src.name),
     }
+    write_imported(folder, files, card_out, card, origin, license_file)
+    return card_out
+
+
+def write_imported(folder: Path, files: list[tuple[Path, bytes]], card_out: Path, card: dict[str, Any],
+                   origin: Mapping[str, Any] | None, license_file: str | os.PathLike[str] | None) -> None:
+    """Write an imported agent's ``files`` and then its card (atomically), keeping the licence beside them as
+    ``LICENSE-<repository name>`` (named on the card's ``origin.license_file``)."""
     folder.mkdir(parents=True, exist_ok=True)
     if license_file is not None:
         lic = Path(license_file)
@@ -368,10 +393,9 @@ def import_victim(
             shutil.copyfile(lic, target)
     text = json.dumps(card, indent=1, allow_nan=False) + "\n"
     write_atomically([*files, (card_out, text.encode())])
-    return card_out
 
 
-def _origin_path(root: str | os.PathLike[str] | None, path: Path) -> str:
+def origin_path(root: str | os.PathLike[str] | None, path: Path) -> str:
     if root is not None:
         try:
             return str(path.resolve().relative_to(Path(root).resolve()))
