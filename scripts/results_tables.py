@@ -70,7 +70,8 @@ def _training(c: dict) -> str:
 def victims_section(cards: list[dict]) -> list[str]:
     out = ["| victim | task | training (the shipped checkpoint) | natural return |", "|---|---|---|---:|"]
     for c in cards:
-        if c.get("role") is None and c.get("source") != "huanzhang12/SA_DDPG" and "natural_return" in c:
+        # Released agents have their own tables (sa_ddpg_section; docs/wocar_victims.md for WocaR-RL's).
+        if c.get("role") is None and c.get("source") not in ("huanzhang12/SA_DDPG", "umd-huang-lab/WocaR-RL") and "natural_return" in c:
             out.append(f"| `{c['name']}` | {c['task']} | {_training(c)} | {_pm(c['natural_return'])} |")
     return out
 

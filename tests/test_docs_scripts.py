@@ -55,6 +55,29 @@ def test_import_sa_ddpg_imports_a_released_agent(tmp_path: Path, monkeypatch):
     assert (tmp_path / "LICENSE-SA_DDPG").read_text() == (REPO / "policies" / "LICENSE-SA_DDPG").read_text()
 
 
+WOCAR = REPO.parent / "shared" / "external" / "WocaR-RL"
+
+
+def test_wocar_victims_table_regenerates_the_committed_doc(tmp_path: Path):
+    doc = REPO / "docs" / "wocar_victims.md"
+    out = tmp_path / "w.md"
+    out.write_text(doc.read_text())
+    assert _run("wocar_victims_table.py", ["--out", str(out)]) == 0
+    assert out.read_text() == doc.read_text()
+    assert _run("wocar_victims_table.py", ["--policies", str(tmp_path)]) == 2
+
+
+@pytest.mark.skipif(not WOCAR.is_dir(), reason="the WocaR-RL release is not beside the repo")
+def test_import_wocar_imports_a_released_agent_as_shipped(tmp_path: Path, monkeypatch):
+    monkeypatch.setenv("OSRL_ARENA_POLICIES", str(tmp_path))
+    assert _run("import_wocar.py", [str(WOCAR), "--only", "hopper", "--episodes", "1"]) == 0
+    card = json.loads((tmp_path / "liang2022-wocar-ppo-hopper.json").read_text())
+    shipped = json.loads((REPO / "policies" / "liang2022-wocar-ppo-hopper.json").read_text())
+    assert card["sha256"] == shipped["sha256"] and card["origin"] == shipped["origin"] and card["notes"] == shipped["notes"]
+    assert math.isclose(card["natural_return"]["returns"][0], shipped["natural_return"]["returns"][0], rel_tol=1e-6)
+    assert (tmp_path / "LICENSE-WocaR-RL").read_text() == (REPO / "policies" / "LICENSE-WocaR-RL").read_text()
+
+
 def test_table1_and_its_claims_regenerate_from_the_committed_rows(tmp_path: Path):
     table, claims = tmp_path / "t1.md", tmp_path / "c.txt"
     argv = ["--db", str(REPO / "docs" / "data" / "paper.csv.gz"), "--extra", "--ci", "--out", str(table),
@@ -106,5 +129,5 @@ def test_results_page_regenerates_from_the_cards_and_rows(tmp_path: Path):
     assert out.read_text() == (REPO / "docs" / "results.md").read_text()
     text = out.read_text()
     for card in (REPO / "policies").glob("*.json"):
-        if not card.name.startswith(("dyn-", "zhang2020-")):
+        if not card.name.startswith(("dyn-", "zhang2020-", "liang2022-")):  # released agents: their own pages
             assert f"`{card.stem}`" in text  # every victim trained here and every learned attacker

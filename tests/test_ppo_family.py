@@ -294,3 +294,4 @@ def test_gradient_attacks_refuse_a_recurrent_victim_clearly_and_work_on_the_mlp_
     clean = play_episode(NoAttack(), Passthrough(), mlp, seed=0, **kw)
     attacked = play_episode(make_attacker("fgsm-critic", mlp), Passthrough(), mlp, seed=0, **kw)
     assert attacked.attacked_steps > 0 and attacked.return_ != clean.return_
+

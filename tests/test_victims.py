@@ -27,7 +27,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from osrl_arena.agents import ArenaSpec
-from osrl_arena.errors import ArtifactError
+from osrl_arena.errors import ArtifactError, ConfigError
 from osrl_arena.victims import SB3Victim, evaluate_victim, load_victim, policies_dir, ship_victim, shipped_victims
 from osrl_arena.victims.sb3 import card_matches
 
@@ -605,11 +605,15 @@ def test_every_shipped_victim(card_path: Path) -> None:
     import hashlib
 
     card = json.loads(card_path.read_text())
-    zip_path = card_path.with_suffix(".model" if card.get("artifact") == "deeprl" else ".zip")
+    zip_path = card_path.with_suffix(".model" if card.get("artifact") in ("deeprl", "ppo-family") else ".zip")
     assert hashlib.sha256(zip_path.read_bytes()).hexdigest() == card["sha256"]
     victim = load_victim(zip_path)  # untrusted: the card's sha256, task and shapes are all checked
     assert victim.name == card["name"] == card_path.stem and victim.task == card["task"]
     assert [victim.obs_dim] == card["obs_shape"] and [victim.act_dim] == card["action_shape"]
+    if card.get("policy") == "lstm":  # recurrent: no stateless actor to differentiate (tests/test_ppo_family.py)
+        with pytest.raises(ConfigError, match="recurrent"):
+            victim.actor  # noqa: B018 - the property raises
+        return
     _check_gradient_matches_finite_differences(victim, _states(card["task"], victim, n=3))
     if victim.critic is not None:
         obs = torch.as_tensor(_states(card["task"], victim, n=3), dtype=torch.float32).requires_grad_(True)
