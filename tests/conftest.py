@@ -24,3 +24,15 @@ def alone_and_batched():
         return alone, play_batch(*agents(), victim, list(seeds), **kw)
 
     return play
+
+
+def one_line_exit_2(capsys, argv, *needles):
+    """Run ``osrl-arena argv``: exit code 2 and one line on stderr holding every needle; returns that line."""
+    from osrl_arena.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    for needle in needles:
+        assert needle in err, err
+    return err

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import one_line_exit_2
 from osrl_arena import NoAttack, Passthrough, UniformNoise, play_episode
 from osrl_arena.artifacts import policies_dir
 from osrl_arena.cli import main
@@ -32,15 +33,6 @@ VICTIMS = {  # name -> (task, policy, has worst-case Q)
     "liang2022-wocar-ppo-ant": ("sa_ddpg/Ant-v5", "lstm", False),
 }
 HOPPER = policies_dir() / "liang2022-wocar-ppo-hopper.model"
-
-
-def _one_line_exit_2(capsys: pytest.CaptureFixture, argv: list[str], *needles: str) -> str:
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1, err
-    for needle in needles:
-        assert needle in err, err
-    return err
 
 
 # ------------------------------------------------------------------------------------------- the shipped files
@@ -135,7 +127,7 @@ def test_truncated_file_is_refused_and_nothing_is_written(tmp_path, capsys):
     cut = tmp_path / "cut.model"
     cut.write_bytes(raw[: len(raw) // 2])
     out = tmp_path / "policies"
-    _one_line_exit_2(capsys, ["import-victim", str(cut), "--task", "Hopper-v5", "--name", "x", "--policies", str(out)],
+    one_line_exit_2(capsys, ["import-victim", str(cut), "--task", "Hopper-v5", "--name", "x", "--policies", str(out)],
                      "truncated or corrupt")
     assert not out.exists()
 
@@ -151,7 +143,7 @@ def test_tampered_copy_is_refused_against_its_card(tmp_path, monkeypatch, capsys
     monkeypatch.setenv("OSRL_ARENA_POLICIES", str(folder))
     with pytest.raises(ArtifactError, match="was modified, truncated or replaced"):
         load_victim("liang2022-wocar-ppo-hopper")
-    _one_line_exit_2(capsys, ["evaluate-victim", "liang2022-wocar-ppo-hopper", "--episodes", "1"], "sha256")
+    one_line_exit_2(capsys, ["evaluate-victim", "liang2022-wocar-ppo-hopper", "--episodes", "1"], "sha256")
 
 
 @pytest.mark.parametrize("task, needle", [("Walker2d-v5", "task Walker2d-v5 has observations (17,)"),
@@ -159,15 +151,15 @@ def test_tampered_copy_is_refused_against_its_card(tmp_path, monkeypatch, capsys
 def test_wrong_task_is_refused_in_one_line(tmp_path, capsys, task, needle):
     source = HOPPER if task == "Walker2d-v5" else policies_dir() / "liang2022-wocar-ppo-ant.model"
     out = tmp_path / "policies"
-    _one_line_exit_2(capsys, ["import-victim", str(source), "--task", task, "--name", "x", "--policies", str(out)], needle)
+    one_line_exit_2(capsys, ["import-victim", str(source), "--task", task, "--name", "x", "--policies", str(out)], needle)
     assert not out.exists()
 
 
 def test_sa_ddpg_flags_are_refused_for_this_format_and_needed_for_the_other(tmp_path, capsys):
-    _one_line_exit_2(capsys, ["import-victim", str(HOPPER), "--task", "Hopper-v5", "--name", "x", "--kind", "vanilla",
+    one_line_exit_2(capsys, ["import-victim", str(HOPPER), "--task", "Hopper-v5", "--name", "x", "--kind", "vanilla",
                               "--policies", str(tmp_path)], "PPO-family agent: --kind and --sarsa are for SA_DDPG")
     sa = policies_dir() / "zhang2020-ddpg-hopper.model"
-    _one_line_exit_2(capsys, ["import-victim", str(sa), "--task", "Hopper-v5", "--name", "x", "--policies", str(tmp_path)],
+    one_line_exit_2(capsys, ["import-victim", str(sa), "--task", "Hopper-v5", "--name", "x", "--policies", str(tmp_path)],
                      "needs --config and --kind")
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import one_line_exit_2
 from osrl_arena import NoAttack, Passthrough, UniformNoise, play_episode
 from osrl_arena.agents import ArenaSpec
 from osrl_arena.attacks import make_attacker
@@ -61,15 +62,6 @@ def imported(tmp_path: Path) -> Path:
                          policies=tmp_path / "policies", origin={"repository": "example/fake", "commit": "0" * 40})
 
 
-def _one_line_exit_2(capsys: pytest.CaptureFixture, argv: list[str], *needles: str) -> str:
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1, err
-    for needle in needles:
-        assert needle in err, err
-    return err
-
-
 # --------------------------------------------------------------------------------- importer and loader
 
 
@@ -104,14 +96,14 @@ def test_tampered_file_is_refused_in_one_line(imported: Path, capsys):
     model.write_bytes(bytes(raw))
     with pytest.raises(ArtifactError, match="sha256"):
         load_victim(model)
-    _one_line_exit_2(capsys, ["evaluate-victim", str(model)], "evaluate-victim", "sha256")
+    one_line_exit_2(capsys, ["evaluate-victim", str(model)], "evaluate-victim", "sha256")
 
 
 def test_truncated_file_is_refused_in_one_line(tmp_path: Path, capsys):
     src = _fake_agent(tmp_path / "model_best.model", 4, 1)
     src.write_bytes(src.read_bytes()[:300])
     cfg = _fake_config(tmp_path / "cfg.json", 4, 1)
-    _one_line_exit_2(capsys, ["import-victim", str(src), "--config", str(cfg), "--name", "x", "--task",
+    one_line_exit_2(capsys, ["import-victim", str(src), "--config", str(cfg), "--name", "x", "--task",
                               "InvertedPendulum-v5", "--kind", "vanilla", "--policies", str(tmp_path / "p")],
                      "truncated or corrupt")
     assert not (tmp_path / "p").exists() or not any((tmp_path / "p").iterdir())
@@ -127,7 +119,7 @@ def test_pickled_code_is_never_run(tmp_path: Path, capsys):
     src = tmp_path / "model_best.model"
     src.write_bytes(pickle.dumps({"fc_action.0.weight": Payload()}))
     cfg = _fake_config(tmp_path / "cfg.json", 4, 1)
-    _one_line_exit_2(capsys, ["import-victim", str(src), "--config", str(cfg), "--name", "x", "--task",
+    one_line_exit_2(capsys, ["import-victim", str(src), "--config", str(cfg), "--name", "x", "--task",
                               "InvertedPendulum-v5", "--kind", "vanilla", "--policies", str(tmp_path / "p")])
     assert not marker.exists()
 
@@ -135,7 +127,7 @@ def test_pickled_code_is_never_run(tmp_path: Path, capsys):
 def test_wrong_task_is_refused_in_one_line(tmp_path: Path, capsys):
     src = _fake_agent(tmp_path / "model_best.model", 4, 1)
     cfg = _fake_config(tmp_path / "cfg.json", 11, 3)
-    _one_line_exit_2(capsys, ["import-victim", str(src), "--config", str(cfg), "--name", "x", "--task", "Hopper-v5",
+    one_line_exit_2(capsys, ["import-victim", str(src), "--config", str(cfg), "--name", "x", "--task", "Hopper-v5",
                               "--kind", "vanilla", "--policies", str(tmp_path / "p")],
                      "observations (4,)", "Hopper-v5 has observations (11,)")
 
@@ -143,7 +135,7 @@ def test_wrong_task_is_refused_in_one_line(tmp_path: Path, capsys):
 def test_wrong_layout_is_refused_naming_the_layout_that_fits(tmp_path: Path, capsys):
     src = _fake_agent(tmp_path / "model_best.model", 11, 2)  # Reacher-v2's 11 features
     cfg = _fake_config(tmp_path / "cfg.json", 11, 2)
-    _one_line_exit_2(capsys, ["import-victim", str(src), "--config", str(cfg), "--name", "x", "--task", "Reacher-v5",
+    one_line_exit_2(capsys, ["import-victim", str(src), "--config", str(cfg), "--name", "x", "--task", "Reacher-v5",
                               "--kind", "vanilla", "--policies", str(tmp_path / "p")], "sa_ddpg/Reacher-v5")
     # and a shipped victim of the v2 layout refuses the plain task when the arena sets it up
     victim = load_victim("zhang2020-ddpg-reacher")
@@ -322,4 +314,4 @@ def test_play_takes_the_scale_unit(capsys):
     assert main(["play", "--victim", "zhang2020-ddpg-invertedpendulum", "--attacker", "rs", "--eps", "0.3",
                  "--eps-unit", "scale", "--max-steps", "5"]) == 0
     assert "eps=0.3 (scale units)" in capsys.readouterr().out
-    _one_line_exit_2(capsys, ["play", "--victim", "ddpg-invertedpendulum", "--eps-unit", "scale"], "obs_scale")
+    one_line_exit_2(capsys, ["play", "--victim", "ddpg-invertedpendulum", "--eps-unit", "scale"], "obs_scale")

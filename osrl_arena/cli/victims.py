@@ -347,7 +347,8 @@ def run_import(args: argparse.Namespace) -> int:
     import sys
 
     from osrl_arena.artifacts import read_artifact_bytes
-    from osrl_arena.victims.deeprl import import_victim, is_ppo_family
+    from osrl_arena.victims.deeprl import import_victim
+    from osrl_arena.victims.ppo_family import is_ppo_family
 
     origin = {"repository": args.repository, "commit": args.commit}
     command = shlex.join(["osrl-arena", *sys.argv[1:]]) if sys.argv[1:2] == ["import-victim"] else ""

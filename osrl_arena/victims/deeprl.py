@@ -37,7 +37,6 @@ import hashlib
 import json
 import os
 import re
-import shutil
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -45,16 +44,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from osrl_arena.artifacts import load_tensors, package_versions, policies_dir, read_artifact_bytes, write_atomically
+from osrl_arena.artifacts import load_tensors, read_artifact_bytes
 from osrl_arena.errors import ArtifactError
+from osrl_arena.victims.ppo_family import is_ppo_family, victim_from_bytes
+from osrl_arena.victims.released import check_sizes, destination, origin_path, provenance, write_imported
 
 KINDS = {"vanilla": "ddpg", "sa-ddpg-convex": "sa-ddpg", "sa-ddpg-sgld": "sa-ddpg"}
 """Released kinds and the algorithm each is (SA-DDPG with the convex-relaxation or the SGLD regulariser)."""
 
-SUFFIX = ".model"
 SARSA_SUFFIX = ".sarsa.model"
 _LAYERS = (0, 2, 4)
-NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _CARD_FORMAT = "osrl_arena victim card v1"
 _SARSA_NAME = re.compile(r"model_sarsa_(?P<start>[^_]+)_(?P<end>[^_]+)_(?P<steps>[^_]+)_(?P<start_step>[^_]+)_(?P<reg>[^_]+)$")
 
@@ -142,13 +141,6 @@ def _sha256(raw: bytes) -> str:
     return hashlib.sha256(raw).hexdigest()
 
 
-def is_ppo_family(raw: bytes) -> bool:
-    """Whether ``raw`` is a PPO-family agent (:func:`osrl_arena.victims.ppo_family.is_ppo_family`)."""
-    from osrl_arena.victims.ppo_family import is_ppo_family as sniff
-
-    return sniff(raw)
-
-
 def _read(path: Path) -> bytes:
     return read_artifact_bytes(path, "DeepRL state dict")
 
@@ -158,10 +150,6 @@ def load_deeprl_victim(path: Path, card: dict[str, Any], task: str | None, trust
     from osrl_arena.victims.sb3 import SB3Victim, _task_spaces
 
     raw = _read(path)
-    if card.get("artifact") == "ppo-family" or (not card and is_ppo_family(raw)):
-        from osrl_arena.victims.ppo_family import load_ppo_victim  # WocaR-PPO and its family (not state dicts)
-
-        return load_ppo_victim(path, card, task, trust)
     sha = _sha256(raw)
     if not card and not trust:
         raise ArtifactError(
@@ -173,10 +161,14 @@ def load_deeprl_victim(path: Path, card: dict[str, Any], task: str | None, trust
             f"{path} has sha256 {sha[:16]}..., but its card says {str(card.get('sha256'))[:16]}...: the file was "
             "modified, truncated or replaced; import it again, or pass trust=True (--trust) if you trust it"
         )
-    state = read_state_dict(raw, path)
+    # WocaR-PPO and its family pickle more than a state dict: osrl_arena.victims.ppo_family reads them.
+    ppo_family = card.get("artifact") == "ppo-family" or (not card and is_ppo_family(raw))
+    state = None if ppo_family else read_state_dict(raw, path)
     task = task or card.get("task")
     if not task:
         raise ArtifactError(f"{path}: no task given and no card naming one; pass task=...")
+    if state is None:
+        return victim_from_bytes(raw, path, card, task, str(card.get("name") or path.stem))
     obs_shape, act_shape, low, high = _task_spaces(task)
     check_fits(path, state, task, obs_shape, act_shape, card.get("task"))
     actor, critic = build_networks(state, np.asarray(low), np.asarray(high))
@@ -190,34 +182,6 @@ def check_fits(path: Path, state: Mapping[str, torch.Tensor], task: str, obs_sha
     """Refuse (one line) a network whose sizes do not fit ``task``, naming the layout variant that fits."""
     n, m = state["fc_action.0.weight"].shape[1], state["fc_action.4.weight"].shape[0]
     check_sizes(path, n, m, task, obs_shape, act_shape, card_task)
-
-
-def check_sizes(path: Path, n: int, m: int, task: str, obs_shape: tuple, act_shape: tuple, card_task: Any = None) -> None:
-    """Refuse (one line) a policy from ``n`` observations to ``m`` actions that does not fit ``task``, naming the
-    layout variant of the same physics that fits (e.g. ``sa_ddpg/Ant-v5`` for Ant-v2's 111 features)."""
-    from osrl_arena.env.tasks import TASKS
-
-    if (n,) == tuple(obs_shape) and (m,) == tuple(act_shape):
-        return
-    base = TASKS[task].base_task if task in TASKS else task
-    fits = [
-        t for t, spec in TASKS.items() if spec.base_task == base and t != task and _obs_size(t) == n
-    ]
-    hint = (
-        f"; it fits {fits[0]} ({TASKS[fits[0]].layout or 'the same physics'}): use that task" if fits
-        else "; import it for the task it was trained on"
-    )
-    trained = f" (its card says {card_task})" if card_task and card_task != task else ""
-    raise ArtifactError(
-        f"{path}: the network takes observations ({n},) and gives actions ({m},), but task {task} has observations "
-        f"{tuple(obs_shape)} and actions {tuple(act_shape)}{trained}{hint}"
-    )
-
-
-def _obs_size(task: str) -> int:
-    from osrl_arena.victims.sb3 import _task_spaces
-
-    return int(_task_spaces(task)[0][0])
 
 
 # ------------------------------------------------------------------------------------------ robust Sarsa
@@ -301,17 +265,10 @@ def import_victim(
     from osrl_arena.env.tasks import get_task
     from osrl_arena.victims.sb3 import _task_spaces, natural_return_entry, natural_returns
 
-    if not NAME_RE.match(name):
-        raise ArtifactError(f"name must match {NAME_RE.pattern} (e.g. zhang2020-ddpg-hopper), got {name!r}")
     if kind not in KINDS:
         raise ArtifactError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
-    if episodes < 1:
-        raise ArtifactError(f"episodes must be >= 1, got {episodes}")
+    folder, model_out, card_out = destination(name, episodes, policies, overwrite, "zhang2020-ddpg-hopper")
     spec = get_task(task)
-    folder = policies_dir() if policies is None else Path(policies)
-    model_out, card_out = folder / f"{name}{SUFFIX}", folder / f"{name}.json"
-    if not overwrite and (model_out.exists() or card_out.exists() or (folder / f"{name}.zip").exists()):
-        raise ArtifactError(f"victim {name} is already shipped in {folder}; pick another name or pass --overwrite")
     src = Path(source)
     raw = _read(src)
     state = read_state_dict(raw, src)
@@ -368,40 +325,10 @@ def import_victim(
         "action_shape": list(act_shape),
         "action_low": [float(x) for x in low],
         "action_high": [float(x) for x in high],
-        "sha256": _sha256(raw),
-        "model_bytes": len(raw),
-        "origin": {**dict(origin or {}), "path": origin_path(root, src), "sha256": _sha256(raw)},
-        "command": command,
-        "versions": package_versions(("torch", "gymnasium", "mujoco", "numpy")),
-        "source": str((origin or {}).get("repository") or src.name),
+        **provenance(raw, src, origin, root, command),
     }
     write_imported(folder, files, card_out, card, origin, license_file)
     return card_out
-
-
-def write_imported(folder: Path, files: list[tuple[Path, bytes]], card_out: Path, card: dict[str, Any],
-                   origin: Mapping[str, Any] | None, license_file: str | os.PathLike[str] | None) -> None:
-    """Write an imported agent's ``files`` and then its card (atomically), keeping the licence beside them as
-    ``LICENSE-<repository name>`` (named on the card's ``origin.license_file``)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    if license_file is not None:
-        lic = Path(license_file)
-        stem = str((origin or {}).get("repository") or lic.parent.name).rsplit("/", 1)[-1]
-        card["origin"]["license_file"] = f"LICENSE-{stem}"
-        target = folder / card["origin"]["license_file"]
-        if not target.exists():
-            shutil.copyfile(lic, target)
-    text = json.dumps(card, indent=1, allow_nan=False) + "\n"
-    write_atomically([*files, (card_out, text.encode())])
-
-
-def origin_path(root: str | os.PathLike[str] | None, path: Path) -> str:
-    if root is not None:
-        try:
-            return str(path.resolve().relative_to(Path(root).resolve()))
-        except ValueError:
-            pass
-    return path.name
 
 
 def _read_config(path: Path, n: int, m: int) -> dict[str, Any]:

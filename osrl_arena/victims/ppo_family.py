@@ -54,9 +54,10 @@ import torch
 from torch import nn
 
 from osrl_arena.agents import ArenaSpec, BaseAgent
-from osrl_arena.artifacts import _refused_global, one_line, package_versions, policies_dir, read_artifact_bytes
+from osrl_arena.artifacts import _refused_global, one_line, read_artifact_bytes
 from osrl_arena.errors import ArtifactError, ConfigError
 from osrl_arena.rows import blocked
+from osrl_arena.victims.released import check_sizes, destination, provenance, write_imported
 
 ARTIFACT = "ppo-family"
 """The card's ``artifact`` for these victims (SA_DDPG's are ``deeprl``)."""
@@ -87,7 +88,6 @@ _RANDOM_CTORS = (
 _DTYPES = ("BoolDType", *(f"{k}{b}DType" for k in ("Int", "UInt") for b in (8, 16, 32, 64)),
            "Float16DType", "Float32DType", "Float64DType")
 _EPS = 1e-8  # the ZFilter's: (x - mean) / (std + 1e-8)
-_NAME_RE_HINT = "e.g. liang2022-wocar-ppo-hopper"
 
 
 class StandIn:
@@ -227,12 +227,9 @@ class ZFilter(nn.Module):
 
 
 def _linear(state: Mapping[str, torch.Tensor], prefix: str) -> nn.Linear:
-    w, b = state[f"{prefix}.weight"], state[f"{prefix}.bias"]
-    layer = nn.Linear(w.shape[1], w.shape[0])
-    with torch.no_grad():
-        layer.weight.copy_(w.float())
-        layer.bias.copy_(b.float())
-    return layer
+    from osrl_arena.victims.sb3 import _linear as linear
+
+    return linear(state[f"{prefix}.weight"], state[f"{prefix}.bias"])
 
 
 def _mlp(state: Mapping[str, torch.Tensor], head: str, n_in: int, path: Path, what: str) -> nn.Sequential:
@@ -424,7 +421,6 @@ def _sha256(raw: bytes) -> str:
 
 def victim_from_bytes(raw: bytes, path: Path, card: dict[str, Any], task: str, name: str) -> Any:
     """The victim of the released file's bytes on ``task`` (shapes checked): an SB3Victim or a RecurrentPPOVictim."""
-    from osrl_arena.victims.deeprl import check_sizes
     from osrl_arena.victims.sb3 import SB3Victim, _task_spaces
 
     agent = read_agent(raw, path)
@@ -439,25 +435,6 @@ def victim_from_bytes(raw: bytes, path: Path, card: dict[str, Any], task: str, n
         return RecurrentPPOVictim(nets["step"], card=card, sha256=sha, name=name, task=task, path=path)  # type: ignore[arg-type]
     return SB3Victim(nets["actor"], nets["critic"], nets["value"], card=card, sha256=sha, name=name, algo="ppo",  # type: ignore[arg-type]
                      task=task, path=path)
-
-
-def load_ppo_victim(path: Path, card: dict[str, Any], task: str | None, trust: bool) -> Any:
-    """The PPO-family victim in ``path`` with its card, sha256 checked unless ``trust``; shapes fit ``task``."""
-    raw = read_artifact_bytes(path, "PPO-family agent")
-    if not card and not trust:
-        raise ArtifactError(
-            f"{path} has no card ({path.with_suffix('.json').name}), so nothing vouches for it or names its task; "
-            "import it with `osrl-arena import-victim` (or pass trust=True and task=...)"
-        )
-    if card and not trust and _sha256(raw) != card.get("sha256"):
-        raise ArtifactError(
-            f"{path} has sha256 {_sha256(raw)[:16]}..., but its card says {str(card.get('sha256'))[:16]}...: the file "
-            "was modified, truncated or replaced; import it again, or pass trust=True (--trust) if you trust it"
-        )
-    task = task or card.get("task")
-    if not task:
-        raise ArtifactError(f"{path}: no task given and no card naming one; pass task=...")
-    return victim_from_bytes(raw, path, card, task, str(card.get("name") or path.stem))
 
 
 # ----------------------------------------------------------------------------------------------- importing
@@ -504,18 +481,10 @@ def import_ppo_victim(
     Nothing is written unless the file reads, fits ``task`` and plays its clean episodes.
     """
     from osrl_arena.env.tasks import get_task
-    from osrl_arena.victims.deeprl import NAME_RE, origin_path, write_imported
     from osrl_arena.victims.sb3 import _task_spaces, natural_return_entry, natural_returns
 
-    if not NAME_RE.match(name):
-        raise ArtifactError(f"name must match {NAME_RE.pattern} ({_NAME_RE_HINT}), got {name!r}")
-    if episodes < 1:
-        raise ArtifactError(f"episodes must be >= 1, got {episodes}")
+    folder, model_out, card_out = destination(name, episodes, policies, overwrite, "liang2022-wocar-ppo-hopper")
     spec = get_task(task)
-    folder = policies_dir() if policies is None else Path(policies)
-    model_out, card_out = folder / f"{name}.model", folder / f"{name}.json"
-    if not overwrite and (model_out.exists() or card_out.exists() or (folder / f"{name}.zip").exists()):
-        raise ArtifactError(f"victim {name} is already shipped in {folder}; pick another name or pass --overwrite")
     src = Path(source)
     raw = read_artifact_bytes(src, "PPO-family agent")
     cfg = _config_fields(config)
@@ -569,13 +538,8 @@ def import_ppo_victim(
         "action_shape": list(act_shape),
         "action_low": [float(x) for x in low],
         "action_high": [float(x) for x in high],
-        "sha256": _sha256(raw),
-        "model_bytes": len(raw),
+        **provenance(raw, src, origin, root, command),
         "serialization": "torch zip" if raw.startswith(_ZIP_MAGIC) else "torch legacy",
-        "origin": {**dict(origin or {}), "path": origin_path(root, src), "sha256": _sha256(raw)},
-        "command": command,
-        "versions": package_versions(("torch", "gymnasium", "mujoco", "numpy")),
-        "source": str((origin or {}).get("repository") or src.name),
         "notes": notes,
     }
     write_imported(folder, [(model_out, raw)], card_out, card, origin, license_file)
