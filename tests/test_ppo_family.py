@@ -69,7 +69,7 @@ def test_the_recogniser_reads_content_not_names(tmp_path):
 # ------------------------------------------------------------------------------------------ hostile input
 
 
-def _hostile_file(path: Path, monkeypatch: pytest.MonkeyPatch, call: object, args: tuple) -> Path:
+def _hostile_file(path: Path, monkeypatch: pytest.MonkeyPatch, call: object, args: tuple, zip_format: bool = False) -> Path:
     """A legacy torch file of the family's shape (a policy_gradients Env among tensors) that names ``call``: a
     plain unpickler would call ``call(*args)``."""
 
@@ -88,7 +88,7 @@ def _hostile_file(path: Path, monkeypatch: pytest.MonkeyPatch, call: object, arg
     state = OrderedDict(w=torch.zeros(2, 2))
     # The hook first: a plain unpickler runs it before it needs any module of the original code.
     torch.save({"hook": Evil(), "policy_model": state, "val_model": state, "envs": [Env()]}, path,
-               _use_new_zipfile_serialization=False)
+               _use_new_zipfile_serialization=zip_format)
     return path
 
 
@@ -96,11 +96,12 @@ def _hostile_file(path: Path, monkeypatch: pytest.MonkeyPatch, call: object, arg
 # commands.check_call) that torch's unpickler maps back (exec) or not.
 @pytest.mark.parametrize("call, named", [(os.system, "posix.system"), (builtins.exec, "exec"),
                                          (subprocess.check_call, "commands.check_call")])
-def test_a_file_naming_any_callable_is_refused_and_runs_nothing(tmp_path, monkeypatch, capsys, call, named):
+@pytest.mark.parametrize("zip_format", [False, True], ids=["legacy", "zip"])
+def test_a_file_naming_any_callable_is_refused_and_runs_nothing(tmp_path, monkeypatch, capsys, call, named, zip_format):
     marker = tmp_path / "ran"
     argument = f"import pathlib; pathlib.Path({str(marker)!r}).touch()" if call is builtins.exec else f"touch {marker}"
     args = (["touch", str(marker)],) if call is subprocess.check_call else (argument,)
-    hostile = _hostile_file(tmp_path / "hostile.model", monkeypatch, call, args)
+    hostile = _hostile_file(tmp_path / "hostile.model", monkeypatch, call, args, zip_format)
     monkeypatch.delitem(sys.modules, "policy_gradients.custom_env")  # the loader must not need the original code
     assert is_ppo_family(hostile.read_bytes())
     out = tmp_path / "policies"
@@ -120,6 +121,16 @@ def test_an_unknown_class_of_the_original_code_is_refused_by_name(tmp_path):
     assert bad != raw
     with pytest.raises(ArtifactError, match="refused global policy_gradients.torch_utils.Identitz"):
         read_agent(bad, tmp_path / "x.model")
+
+
+def test_a_released_file_without_card_loads_only_when_trusted(tmp_path):
+    bare = tmp_path / "wocar_hopper.model"
+    shutil.copy(HOPPER, bare)
+    with pytest.raises(ArtifactError, match="has no card"):
+        load_victim(bare, task="Hopper-v5")
+    victim, shipped = load_victim(bare, task="Hopper-v5", trust=True), load_victim("liang2022-wocar-ppo-hopper")
+    x = np.asarray(shipped.card["obs_normalizer"]["mean"])[None] + 0.1
+    np.testing.assert_array_equal(victim.act(x), shipped.act(x))
 
 
 def test_truncated_file_is_refused_and_nothing_is_written(tmp_path, capsys):
@@ -287,3 +298,43 @@ def test_gradient_attacks_refuse_a_recurrent_victim_clearly_and_work_on_the_mlp_
     attacked = play_episode(make_attacker("fgsm-critic", mlp), Passthrough(), mlp, seed=0, **kw)
     assert attacked.attacked_steps > 0 and attacked.return_ != clean.return_
 
+
+# A fresh process under MKL's AVX2 kernels (its SSE4.2 ones: slow): the LSTM victim's rows through
+# osrl_arena.rows.blocked equal a row alone at its position of a block with any filler, and episodes alone
+# equal them batched (tests/test_engine.py does the same for the MLP victims).
+_CROSS_BLAS = r"""
+import numpy as np, torch
+torch.set_num_threads(1)
+from osrl_arena import Passthrough, UniformNoise, play_episode
+from osrl_arena.env.batch import play_batch
+from osrl_arena.rows import BLOCK, blocked
+from osrl_arena.victims import load_victim
+
+v = load_victim("liang2022-wocar-ppo-halfcheetah")
+rng = np.random.default_rng(0)
+bad = 0
+for m in (5, 21, 40):
+    x = torch.as_tensor(rng.normal(size=(m, v.obs_dim)), dtype=torch.float32)
+    h, c = (torch.as_tensor(rng.normal(size=(m, v.hidden_size)), dtype=torch.float32) for _ in range(2))
+    y = blocked(v.step, x, h, c)
+    for k in range(m):
+        fill = [torch.as_tensor(rng.normal(size=(BLOCK, t.shape[1])), dtype=torch.float32) for t in (x, h, c)]
+        for f, t in zip(fill, (x, h, c)):
+            f[k % BLOCK] = t[k]
+        bad += not torch.equal(v.step(*fill)[k % BLOCK], y[k])
+kw = dict(task=v.task, eps=0.15, eps_unit="scale", obs_scale=np.asarray(v.card["obs_scale"]), attack_rate=0.5,
+          max_episode_steps=25)
+seeds = [2, 18, 34, 5, 9]
+key = lambda r: (r.return_, r.length, r.attacked_steps)
+alone = [key(play_episode(UniformNoise(), Passthrough(), v, seed=s, **kw)) for s in seeds]
+batched = [key(r) for r in play_batch(UniformNoise(), Passthrough(), v, seeds, **kw)]
+print("ALL EQUAL" if bad == 0 and alone == batched else f"MISMATCH rows {bad}, episodes {alone} {batched}")
+"""
+
+
+@pytest.mark.parametrize("isa", ["AVX2", pytest.param("SSE4_2", marks=pytest.mark.slow)])
+def test_lstm_rows_and_episodes_equal_alone_and_batched_under_other_blas_settings(isa):
+    env = {**os.environ, "MKL_ENABLE_INSTRUCTIONS": isa, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", _CROSS_BLAS], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip().endswith("ALL EQUAL"), done.stdout[-2000:]
