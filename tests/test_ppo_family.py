@@ -123,6 +123,14 @@ def test_an_unknown_class_of_the_original_code_is_refused_by_name(tmp_path):
         read_agent(bad, tmp_path / "x.model")
 
 
+def test_an_object_array_is_refused_by_its_type(tmp_path):
+    blob = io.BytesIO()
+    torch.save({"policy_model": {}, "val_model": {}, "envs": [np.array([print], dtype=object)]}, blob,
+               _use_new_zipfile_serialization=False)
+    with pytest.raises(ArtifactError, match="refused (to rebuild a numpy.dtypes.ObjectDType|global builtins.print)"):
+        read_agent(blob.getvalue(), tmp_path / "x.model")
+
+
 def test_a_released_file_without_card_loads_only_when_trusted(tmp_path):
     bare = tmp_path / "wocar_hopper.model"
     shutil.copy(HOPPER, bare)

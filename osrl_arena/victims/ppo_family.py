@@ -46,6 +46,7 @@ import io
 import json
 import os
 import pickle
+import re
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -156,11 +157,13 @@ def read_agent(raw: bytes, path: Path) -> dict[str, Any]:
     except Exception as err:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, EOFError, ... on bad input
         text = one_line(str(err))
         refused = _refused_global(text)
-        if refused or isinstance(err, pickle.UnpicklingError) and "global" in text.lower():
+        built = re.search(r"but got <class '([\w.]+)'>", text)  # an object of a type outside the allowlist
+        if refused or built or isinstance(err, pickle.UnpicklingError) and "global" in text.lower():
+            what = f"global {refused}" if refused else f"to rebuild a {built.group(1)}" if built else "a global"
             raise ArtifactError(
-                f"{path}: refused global {refused or '(unnamed)'}: the PPO-family format allows only tensors, numpy "
-                "arrays and inert stand-ins of the original code's and old gym's classes, and osrl_arena never runs "
-                "pickled code; nothing was loaded or written"
+                f"{path}: refused {what}: the PPO-family format allows only tensors, numpy arrays and inert "
+                "stand-ins of the original code's and old gym's classes, and osrl_arena never runs pickled code; "
+                "nothing was loaded or written"
             ) from err
         raise ArtifactError(
             f"{path} ({len(raw)} bytes) is not a readable PPO-family agent ({type(err).__name__}: {text[:200] or 'no detail'}); "
