@@ -39,8 +39,11 @@ def returns(victim, xml: str | None, episodes: int) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> int:
     import gymnasium
+    import torch
 
     from osrl_arena.victims import load_victim
+
+    torch.set_num_threads(1)  # one env, 16-row forwards: more threads only contend on a shared machine
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=50)
@@ -59,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         for label, xml in (("Walker2d-v5 (both feet 1.9)", None), ("Walker2d-v5, right foot 0.9 as in v2", str(v2_feet))):
             r = returns(victim, xml, args.episodes)
             print(f"{label}: {r.mean():.1f} ± {r.std():.1f} over {len(r)} episodes (seeds 0..{len(r) - 1}), "
-                  f"median {np.median(r):.1f}, min {r.min():.1f}")
+                  f"median {np.median(r):.1f}, min {r.min():.1f}", flush=True)
     return 0
 
 
