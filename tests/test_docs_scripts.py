@@ -67,6 +67,15 @@ def test_wocar_victims_table_regenerates_the_committed_doc(tmp_path: Path):
     assert _run("wocar_victims_table.py", ["--policies", str(tmp_path)]) == 2
 
 
+def test_wocar_walker_friction_plays_both_frictions(capsys):
+    assert _run("wocar_walker_friction.py", ["--episodes", "1"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 2 and out[0].startswith("Walker2d-v5 (both feet 1.9)") and "right foot 0.9" in out[1]
+    shipped = json.loads((REPO / "policies" / "liang2022-wocar-ppo-walker2d.json").read_text())
+    first = float(out[0].split(": ")[1].split(" ")[0])
+    assert math.isclose(first, shipped["natural_return"]["returns"][0], rel_tol=1e-3)  # the card's seed 0, to 0.1%
+
+
 @pytest.mark.skipif(not WOCAR.is_dir(), reason="the WocaR-RL release is not beside the repo")
 def test_import_wocar_imports_a_released_agent_as_shipped(tmp_path: Path, monkeypatch):
     monkeypatch.setenv("OSRL_ARENA_POLICIES", str(tmp_path))
