@@ -72,7 +72,7 @@ def read_artifact_bytes(path: Path, what: str = "artifact", cap: int | None = No
         raise ArtifactError(f"cannot read {path}: {' '.join(str(err).split())}") from err
 
 
-def _refused_global(message: str) -> str:
+def refused_global(message: str) -> str:
     """``io.open`` from torch's "Unsupported global: GLOBAL io.open was not ..." or "Trying to load unsupported
     GLOBAL posix.system whose module posix is blocked" (or "" if it names none)."""
     import re
@@ -106,7 +106,7 @@ def load_tensors(blob: bytes, what: str, remedy: str) -> Any:
         return torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
         # weights_only=True refuses any object but tensors and plain containers: loading it would run code.
-        name = _refused_global(str(err))
+        name = refused_global(str(err))
         detail = f" (it needs {name})" if name else ""
         raise ArtifactError(
             f"{what} holds pickled Python objects{detail}, not plain tensors; osrl_arena never unpickles "
@@ -115,7 +115,7 @@ def load_tensors(blob: bytes, what: str, remedy: str) -> Any:
     except Exception as err:  # torch raises RuntimeError, EOFError, ... on malformed input
         text = one_line(str(err))
         if "Weights only load failed" in text or "Unsupported global" in text:  # an older torch's RuntimeError
-            name = _refused_global(text)
+            name = refused_global(text)
             detail = f" (it needs {name})" if name else ""
             raise ArtifactError(
                 f"{what} holds pickled Python objects{detail}, not plain tensors; osrl_arena never unpickles "

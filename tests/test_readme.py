@@ -52,5 +52,7 @@ def test_readme_tables_name_every_attacker_shield_and_victim():
             assert f"{kind}-*" in named and f"-{suffix}" in named, name
         elif name.startswith("br-"):  # one best response per defence, by pattern (docs/results.md lists each)
             assert "br-*" in named, name
+        elif name.startswith("liang2022-wocar-ppo-"):  # WocaR-PPO's released agents (docs/wocar_victims.md lists each)
+            assert "liang2022-wocar-ppo-*" in named, name
         else:
             assert name in named, name

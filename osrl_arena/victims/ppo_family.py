@@ -55,7 +55,7 @@ import torch
 from torch import nn
 
 from osrl_arena.agents import ArenaSpec, BaseAgent
-from osrl_arena.artifacts import _refused_global, one_line, read_artifact_bytes
+from osrl_arena.artifacts import refused_global, one_line, read_artifact_bytes
 from osrl_arena.errors import ArtifactError, ConfigError
 from osrl_arena.rows import blocked
 from osrl_arena.victims.released import check_sizes, destination, provenance, write_imported
@@ -156,7 +156,7 @@ def read_agent(raw: bytes, path: Path) -> dict[str, Any]:
             agent = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, EOFError, ... on bad input
         text = one_line(str(err))
-        refused = _refused_global(text)
+        refused = refused_global(text)
         built = re.search(r"but got <class '([\w.]+)'>", text)  # an object of a type outside the allowlist
         if refused or built or isinstance(err, pickle.UnpicklingError) and "global" in text.lower():
             what = f"global {refused}" if refused else f"to rebuild a {built.group(1)}" if built else "a global"
