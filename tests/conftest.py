@@ -102,6 +102,8 @@ def check_replay():
         )
 
     return check
+
+
 def one_line_exit_2(capsys, argv, *needles):
     """Run ``osrl-arena argv``: exit code 2 and one line on stderr holding every needle; returns that line."""
     from osrl_arena.cli import main
