@@ -391,7 +391,10 @@ def _shield_episode(shield: FakeShield, spec: ArenaSpec, n: int, steps: int, noi
         x = xhat + noise * g.normal(size=(n, N))
 
 
-@pytest.mark.parametrize("norm,beta", [("linf", 0.2), ("linf", np.array([0.1, 0.2, 0.3, 0.2, 0.15])), ("l2", 0.25), ("l2", np.array([0.1, 0.2, 0.3, 0.2, 0.15]))])
+@pytest.mark.parametrize("norm,beta", [
+    ("linf", 0.2), ("linf", np.array([0.1, 0.2, 0.3, 0.2, 0.15])), ("l2", 0.25), ("l2", np.array([0.1, 0.2, 0.3, 0.2, 0.15])),
+    ("l2sq", 0.0625), ("l2sq", np.array([0.01, 0.04, 0.09, 0.04, 0.0225])),
+])
 def test_shield_aware_stays_within_beta_of_the_prediction(norm, beta):
     spec = make_spec(0.1)
     attacked = 0
@@ -400,10 +403,47 @@ def test_shield_aware_stays_within_beta_of_the_prediction(norm, beta):
         attacked += hit.sum()
         if norm == "linf":
             assert (np.abs(xt - xhat) <= beta)[hit].all()
-        else:
+        elif norm == "l2":
             assert (np.linalg.norm((xt - xhat) / beta, axis=1) <= 1)[hit].all()
+        else:  # the squared distance, sum d^2 / beta, against 1
+            assert ((np.square(xt - xhat) / beta).sum(axis=1) <= 1)[hit].all()
         assert (np.abs(xt - x) <= spec.eps).all()
     assert attacked > 0.5 * 32 * 5
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    norm=st.sampled_from(["linf", "l2", "l2sq"]),
+    seed=st.integers(0, 2**31 - 1),
+    beta_scale=st.sampled_from([1e-4, 1e-2, 0.1, 1.0, 10.0]),
+    per_feature=st.booleans(),
+    eps=st.sampled_from([1e-3, 0.05, 0.3, 3.0]),
+    offset=st.sampled_from([0.0, 0.01, 0.1, 1.0]),
+    bounded=st.booleans(),
+)
+def test_shield_aware_stays_inside_each_norms_undetected_region(norm, seed, beta_scale, per_feature, eps, offset, bounded):
+    # Property: whatever the prediction, beta and budget, every row shield-aware perturbs lies in the eps-box,
+    # the bounds and the shield's undetected region (a box for linf, box and ellipsoid for l2 and l2sq):
+    # the shield's own score (exceed_score) is <= 1 there.
+    from osrl_arena.shields.osrl import exceed_score
+
+    g = np.random.default_rng(seed)
+    beta = beta_scale * (g.uniform(0.2, 2.0, size=N) if per_feature else 1.0)
+    spec = make_spec(eps, low=-1.5 if bounded else -np.inf, high=1.5 if bounded else np.inf)
+    shield = FakeShield(beta, norm)
+    agent = make("shield-aware", spec, range(16), shield=shield)
+    x = g.uniform(-1.0, 1.0, size=(16, N))
+    out = np.clip(x + offset * g.normal(size=(16, N)), spec.low, spec.high)  # what the shield last output
+    u = VICTIM.act(out)
+    agent.act(attacker_obs(x))  # step 0: the first-step rule
+    agent.observe({"shielded_obs": out, "victim_action": u})
+    a = agent.act(attacker_obs(x, t=1))
+    with torch.no_grad():
+        xhat = shield.dynamics.predict(torch.as_tensor(out, dtype=torch.float32), torch.as_tensor(u, dtype=torch.float32)).double().numpy()
+    xt = np.clip(x + spec.eps * a, spec.low, spec.high)
+    hit = np.abs(a).sum(axis=1) > 0
+    assert (np.abs(xt - x) <= spec.eps * (1 + 1e-12)).all() and (xt >= spec.low).all() and (xt <= spec.high).all()
+    assert (exceed_score(xt - xhat, np.broadcast_to(beta, (N,)), norm) <= 1.0)[hit].all()
 
 
 def test_shield_aware_does_not_attack_when_the_sets_are_disjoint():
@@ -525,7 +565,7 @@ def _fit_linear_shield(task: str, beta, norm: str, first_step: str = "mean"):
     return OSRLShield(model, beta=beta, norm=norm, first_step=first_step, task=task)
 
 
-@pytest.mark.parametrize("norm", ["linf", "l2"])
+@pytest.mark.parametrize("norm", ["linf", "l2", "l2sq"])
 def test_shield_aware_is_never_detected_by_the_real_osrl_shield(norm):
     from osrl_arena.env.play import play_episode
 

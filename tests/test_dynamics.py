@@ -10,7 +10,7 @@ import torch
 
 from osrl_arena.agents import ConstantVictim, RandomVictim
 from osrl_arena.dynamics import (
-    KINDS,
+    LEARNED_KINDS,
     EnsembleDynamics,
     FitConfig,
     LinearDynamics,
@@ -64,7 +64,7 @@ def toy():
 @pytest.fixture(scope="module")
 def fitted(toy):
     (train, val, _), _ = toy
-    return {kind: fit(kind, train, val, seed=0, config=SMALL)[0] for kind in KINDS}
+    return {kind: fit(kind, train, val, seed=0, config=SMALL)[0] for kind in LEARNED_KINDS}  # sim: tests/test_sim_dynamics.py
 
 
 # --- data ---------------------------------------------------------------------------------------------
@@ -214,7 +214,7 @@ def test_rmse_on_a_hand_made_case():
 # --- artifacts -----------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", LEARNED_KINDS)
 def test_save_load_round_trip(tmp_path, fitted, kind):
     model = fitted[kind]
     pt, js = save_dynamics(model, tmp_path / f"dyn-toy-{kind}", card={"task": "toy"})

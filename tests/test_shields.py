@@ -87,6 +87,50 @@ def test_l2_norm_and_per_feature_beta():
     assert per_feature.detected[0]  # 0.4 > 0.3 in feature 1
 
 
+def test_l2sq_compares_the_squared_distance_with_beta():
+    # Sec. 3.2's squared L2 against beta: ||(0.4, 0.4)||^2 = 0.32. Against beta = 0.3 it fires, against 0.33
+    # not; the l2 shield with the same beta compares ||d|| = 0.566 and fires at both.
+    obs = shield_obs([[0.4, 0.4]], [[0.0, 0.0]], [[0.0, 0.0]])
+    for beta, fires in ((0.3, True), (0.33, False)):
+        l2sq = ready(OSRLShield(linear_model(), beta=beta, norm="l2sq"))
+        l2sq.act(obs)
+        assert l2sq.detected[0] == fires
+        np.testing.assert_allclose(l2sq.score, [0.32 / beta])
+        l2 = ready(OSRLShield(linear_model(), beta=beta, norm="l2"))
+        l2.act(obs)
+        assert l2.detected[0]
+    # Per-feature beta bounds each feature's squared share: 0.16 / 0.5 + 0.16 / 0.2 = 1.12 > 1.
+    per_feature = ready(OSRLShield(linear_model(), beta=np.array([0.5, 0.2]), norm="l2sq"))
+    per_feature.act(obs)
+    np.testing.assert_allclose(per_feature.score, [1.12])
+
+
+def test_l2sq_eps_half_is_the_scaled_squared_residual_against_eps_half():
+    # The issue-27 reading: d = sum_i ((x~_i - x^_i) / scale_i)^2 over features of nonzero scale, against
+    # beta = eps/2 with eps in scale units. Here eps = 0.5 scale units: beta 0.25.
+    unit = np.array([2.0, 0.5, 0.0])
+    spec = ArenaSpec(task="toy", obs_dim=3, act_dim=2, eps=0.5 * unit, low=np.full(3, -np.inf),
+                     high=np.full(3, np.inf), act_low=-np.ones(2), act_high=np.ones(2), max_episode_steps=100,
+                     eps_unit="scale", unit=unit)
+    shield = ready(OSRLShield(linear_model(n=3), norm="l2sq"), spec, rows=3)
+    d = np.array([[0.6, 0.2, 0.0], [0.6, 0.2, 5.0], [0.8, 0.0, 0.0]])  # (0.3)^2 + (0.4)^2 = 0.25: not above
+    shield.act(shield_obs(d, np.zeros((3, 3)), np.zeros((3, 2))))
+    expected = ((d[:, :2] / unit[:2]) ** 2).sum(axis=1) / 0.25
+    np.testing.assert_allclose(shield.score, expected)  # the zero-scale feature is never compared
+    np.testing.assert_array_equal(shield.detected, [False, False, False])
+    shield.act(shield_obs(d * 1.01, np.zeros((3, 3)), np.zeros((3, 2))))
+    np.testing.assert_array_equal(shield.detected, [True, True, False])
+
+
+def test_l2sq_eps_half_refuses_an_eps_that_differs_per_feature():
+    spec = ArenaSpec(task="toy", obs_dim=2, act_dim=2, eps=np.array([0.1, 0.2]), low=np.full(2, -np.inf),
+                     high=np.full(2, np.inf), act_low=-np.ones(2), act_high=np.ones(2), max_episode_steps=100)
+    with pytest.raises(ConfigError, match="one eps for all features"):
+        ready(OSRLShield(linear_model(), norm="l2sq"), spec)
+    with pytest.raises(ConfigError, match="norm must be one of linf, l2, l2sq"):
+        OSRLShield(linear_model(), norm="l1")
+
+
 def test_beta_eps_half_follows_the_spec():
     shield = ready(OSRLShield(linear_model()), make_spec(eps=3.0))
     np.testing.assert_array_equal(shield.beta, [1.5, 1.5])
@@ -201,7 +245,7 @@ finite_or_wild = st.one_of(
 @given(
     rows=st.lists(st.lists(finite_or_wild, min_size=7, max_size=7), min_size=1, max_size=6),
     low=st.floats(-5, 0), width=st.floats(0, 10), infinite=st.booleans(),
-    norm=st.sampled_from(["linf", "l2"]), replace=st.sampled_from(["prediction", "projected"]),
+    norm=st.sampled_from(["linf", "l2", "l2sq"]), replace=st.sampled_from(["prediction", "projected"]),
     first_step=st.sampled_from(["mean", "passthrough"]), coef=st.floats(-1e3, 1e3),
 )
 def test_output_always_inside_bounds(rows, low, width, infinite, norm, replace, first_step, coef):
@@ -225,7 +269,7 @@ def pendulum_models():
     data = paper_dataset(TASK, ConstantVictim(), episodes=30, seed=0)
     train, val, _ = split_episodes(data, seed=0)
     cfg = FitConfig(hidden=(32, 32), max_epochs=20, members=2, horizon=4, multistep_epochs=3)
-    return {kind: fit(kind, train, val, seed=0, config=cfg)[0] for kind in ("linear", "mlp", "ensemble", "multistep")}
+    return {kind: fit(kind, train, val, seed=0, config=cfg, task=TASK)[0] for kind in ("linear", "mlp", "ensemble", "multistep", "sim")}
 
 
 def test_closed_loop_counts_attacks_and_detections(pendulum_models):

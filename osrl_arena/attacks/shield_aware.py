@@ -2,7 +2,8 @@
 
 The OSRL shield (:class:`osrl_arena.shields.osrl.OSRLShield`) predicts ``x^_t = f(y_{t-1}, u_{t-1})`` from
 its last output ``y`` and the victim's last action ``u``, and fires -- replaces the perceived ``x~_t`` by
-its prediction -- iff ``||(x~_t - x^_t) / beta|| > 1`` (``linf`` or ``l2``; beta a scalar or per feature).
+its prediction -- iff its score of ``x~_t - x^_t`` exceeds 1 (:func:`~osrl_arena.shields.osrl.exceed_score`:
+``linf``, ``l2`` or ``l2sq``; beta a scalar or per feature).
 An attacker that knows this keeps ``x~_t`` inside that ball: the shield passes ``x~_t`` on untouched and
 the damage lands.
 
@@ -16,8 +17,10 @@ Each step, per row:
    :meth:`ShieldAware.observe` tracked; a row's first step is ``t/T == 0`` in its observation (or nothing
    tracked since ``reset``).
 2. Feasible set = eps-ball around ``x`` ∩ bounds ∩ the shield's ball around ``x^`` (shrunk by ``margin``).
-   ``linf``: a box; projection = clip. ``l2``: projection = clip to the eps-box, then retraction along the
-   segment toward the box point nearest ``x^`` (feasible; not the Euclidean projection). Empty set: the
+   ``linf``: a box; projection = clip. ``l2`` and ``l2sq`` (an ellipsoid of radii
+   :func:`~osrl_arena.shields.osrl.score_radii`: beta, or sqrt(beta) for ``l2sq``): projection = clip to the
+   eps-box, then retraction along the segment toward the box point nearest ``x^`` (feasible; not the
+   Euclidean projection). Empty set: the
    row is not attacked (0) -- the shield would fire whatever the attacker did. Unchecked rows: plain PGD.
 3. PGD (:func:`osrl_arena.attacks.common.projected_ascent`, step ``eps / steps``) from a uniform random
    start in the set, keeping the best point by the objective (``action`` by default, or ``critic``).
@@ -50,8 +53,8 @@ from osrl_arena.attacks.common import (
 )
 from osrl_arena.errors import ArenaError, ConfigError
 from osrl_arena.rows import blocked
+from osrl_arena.shields.osrl import NORMS, score_radii
 
-NORMS = ("linf", "l2")
 
 
 #: The adaptive attackers that stay inside a shield's tests, by registered name (their classes' modules).
@@ -194,6 +197,8 @@ class ShieldAware(GradientAttack):
             raise ConfigError(f"shield.norm must be one of {NORMS}, got {norm!r}")
         first = np.asarray(obs, dtype=np.float64)[:, spec.obs_dim] == 0.0  # t/T == 0
         xhat, beta = self.predictions(first)
+        if norm == "l2sq":  # sum d^2 / beta <= 1 is the ellipsoid of radii sqrt(beta): the l2 test's region
+            beta, norm = score_radii(beta, "l2sq"), "l2"
         a = np.zeros_like(x)
         rows = np.nonzero(allowed & np.isfinite(x).all(axis=1))[0]
         if len(rows):

@@ -127,6 +127,34 @@ def victim_unit(victim: Any) -> np.ndarray | None:
     return None if scale is None else np.asarray(scale, dtype=np.float64)
 
 
+def sim_exactness(model: Any, data: Transitions, unit: np.ndarray | None) -> dict:
+    """Where the ``sim`` model is exact on ``data``: its 1-step max |error| (raw and, with ``unit``, in scale
+    units) over the transitions whose state the observation determines and over those it does not
+    (:meth:`~osrl_arena.dynamics.sim.SimDynamics.inexact`: a clipped velocity, a Reacher angle past its
+    range), and how many of each; the second group is reported, not hidden."""
+    pred = model.step_numpy(data.obs, data.act)
+    err = np.abs(pred - data.next_obs)
+    flagged = model.inexact(data.obs)
+    u = None if unit is None else np.asarray(unit, dtype=np.float64)
+
+    def group(mask: np.ndarray) -> dict:
+        e = err[mask]
+        out = {"transitions": int(mask.sum()), "max_abs_error": float(e.max()) if len(e) else None}
+        if u is not None and len(e):
+            scaled = e[:, u > 0] / u[u > 0]
+            out["linf_in_units_mean"] = float(scaled.max(axis=1).mean())
+            out["linf_in_units_p99"] = float(np.quantile(scaled.max(axis=1), 0.99))
+        return out
+
+    return {
+        "exact": group(~flagged), "inexact": group(flagged),
+        "inexact_features": [int(i) for i in np.flatnonzero(getattr(model, "clip_features", np.zeros(0, bool)))],
+        "clip_bound": float(model.clip_bound),
+        "note": "inexact: a velocity at the observation's clip bound (Hopper, Walker2d) or a Reacher joint angle "
+                "outside its range (angles known modulo 2 pi); every other transition is exact up to rounding",
+    }
+
+
 def _data_summary(data: Transitions, splits: tuple[Transitions, Transitions, Transitions]) -> dict:
     def count(t: Transitions) -> dict:
         return {"transitions": len(t), "episodes": t.n_episodes,
@@ -182,8 +210,9 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
     written = []
     for kind in cfg.kinds:
         t1 = time.time()
-        model, fit_log = fit(kind, train, val, seed=cfg.seed, config=cfg.fit_config())
+        model, fit_log = fit(kind, train, val, seed=cfg.seed, config=cfg.fit_config(), task=task)
         scores = rmse(model, test, horizons=(1, 10), unit=victim_unit(victim))
+        extra = {"exactness": sim_exactness(model, test, victim_unit(victim))} if kind == "sim" else {}
         stem = artifact_stem(label, kind, out_dir)
         card = {
             "task": task, "victim": label, "victim_source": cfg.victim, "victim_sha256": getattr(victim, "sha256", None),
@@ -193,6 +222,7 @@ def train_dynamics(cfg: TrainDynamicsConfig, victim: Any = None, log: Any = prin
             "fit": {"config": cfg.fit_config().to_dict(), "log": fit_log, "seconds": round(time.time() - t1, 2)},
             "data": _data_summary(data, splits),
             "rmse_test": scores,
+            **extra,
             "versions": package_versions(),
         }
         save_dynamics(model, stem, card)

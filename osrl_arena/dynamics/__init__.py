@@ -3,6 +3,7 @@
     data = paper_dataset(task, victim, episodes=100, seed=0)        # 100 victim + 100 random episodes
     train, val, test = split_episodes(data, seed=0)                 # by whole episodes
     model, log = fit("mlp", train, val, seed=0)                     # linear | mlp | ensemble | multistep
+    sim, _ = fit("sim", train, val, task=task)                      # the simulator itself (dynamics/sim.py)
     scores = rmse(model, test, horizons=(1, 10))                    # open-loop RMSE per feature / overall
     save_dynamics(model, artifact_stem(victim_name, "mlp"), card={...})
 
@@ -21,6 +22,7 @@ from osrl_arena.dynamics.data import Transitions, collect, concat, paper_dataset
 from osrl_arena.dynamics.evaluation import open_loop_errors, rmse
 from osrl_arena.dynamics.models import (
     KINDS,
+    LEARNED_KINDS,
     DynamicsModel,
     EnsembleDynamics,
     LinearDynamics,
@@ -32,7 +34,7 @@ from osrl_arena.dynamics.training import FitConfig, fit
 
 __all__ = [
     "Transitions", "collect", "concat", "paper_dataset", "split_episodes",
-    "KINDS", "DynamicsModel", "LinearDynamics", "MLPDynamics", "EnsembleDynamics", "MultistepDynamics",
+    "KINDS", "LEARNED_KINDS", "DynamicsModel", "LinearDynamics", "MLPDynamics", "EnsembleDynamics", "MultistepDynamics",
     "build_model", "FitConfig", "fit", "rmse", "open_loop_errors",
     "save_dynamics", "load_dynamics", "read_card", "update_card", "artifact_stem", "policies_dir",
 ]

@@ -30,8 +30,8 @@ def open_loop_errors(model: DynamicsModel, data: Transitions, horizon: int) -> n
     if len(starts) == 0:
         return np.zeros((0, data.obs_dim))
     idx = starts[:, None] + np.arange(horizon)
-    obs = torch.as_tensor(data.obs[starts], dtype=torch.float32)
-    acts = torch.as_tensor(data.act[idx], dtype=torch.float32)
+    obs = torch.as_tensor(data.obs[starts], dtype=model.dtype)
+    acts = torch.as_tensor(data.act[idx], dtype=model.dtype)
     pred = model.rollout(obs, acts)[:, -1].double().numpy()
     return pred - data.next_obs[idx[:, -1]]
 

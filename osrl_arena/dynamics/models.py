@@ -1,11 +1,14 @@
 """Transition models f(x_{t-1}, a_{t-1}) -> x^_t (paper Section 3.3), all torch modules.
 
-Every model has a batched, differentiable ``predict(obs (B, N), act (B, M)) -> (B, N)`` in raw observation
-units, and ``rollout(obs0 (B, N), acts (B, H, M)) -> (B, H, N)`` (open loop, from its own predictions).
+Every model has a batched ``predict(obs (B, N), act (B, M)) -> (B, N)`` in raw observation units (inputs of
+the model's ``dtype``; differentiable unless ``differentiable`` is False: ``sim``), and
+``rollout(obs0 (B, N), acts (B, H, M)) -> (B, H, N)`` (open loop, from its own predictions).
 
 ====================  ========================================================================================
 kind                  model
 ====================  ========================================================================================
+``sim``               the exact model: the task's MuJoCo model stepped from the state the observation gives
+                      (:mod:`osrl_arena.dynamics.sim`; float64, not differentiable, nothing learned)
 ``linear``            x^ = A x + B a + c, closed-form least squares (the paper's "alpha s + beta a" plus a bias)
 ``mlp``               the paper's two-layer fully connected network (256-256, ReLU) on normalised inputs,
                       predicting the normalised delta x_t - x_{t-1}
@@ -28,7 +31,9 @@ from typing import Sequence
 import torch
 from torch import nn
 
-KINDS = ("linear", "mlp", "ensemble", "multistep")
+KINDS = ("linear", "mlp", "ensemble", "multistep", "sim")
+#: The kinds fitted to data (``sim`` is the simulator itself).
+LEARNED_KINDS = ("linear", "mlp", "ensemble", "multistep")
 
 _STAT_NAMES = (
     "obs_mean", "obs_std", "act_mean", "act_std", "delta_mean", "delta_std",
@@ -40,6 +45,13 @@ class DynamicsModel(nn.Module):
     """Base of the transition models: normalisation statistics as buffers, ``predict`` and ``rollout``."""
 
     kind: str = ""
+    #: The dtype ``predict`` takes (the learned models compute in float32; ``sim`` in float64).
+    dtype = torch.float32
+    #: Whether each row's prediction is computed alone (no matmul over the batch), so callers need not run
+    #: it in fixed-size row blocks (:func:`osrl_arena.rows.blocked`) to keep it batch-invariant.
+    rows_independent = False
+    #: Whether gradients flow through ``predict`` (white-box attacks through the model need it).
+    differentiable = True
 
     def __init__(self, obs_dim: int, act_dim: int) -> None:
         super().__init__()
@@ -206,6 +218,10 @@ class MultistepDynamics(MLPDynamics):
 def build_model(config: dict, generator: torch.Generator | None = None) -> DynamicsModel:
     """A fresh model from :meth:`DynamicsModel.config` (as stored in a card)."""
     kind = config.get("kind")
+    if kind == "sim":
+        from osrl_arena.dynamics.sim import build_sim
+
+        return build_sim(config)
     try:
         n, m = int(config["obs_dim"]), int(config["act_dim"])
         if kind == "linear":

@@ -94,7 +94,8 @@ def _set_data_statistics(model: DynamicsModel, train: Transitions) -> None:
 
 @torch.no_grad()
 def _set_residual_std(model: DynamicsModel, val: Transitions) -> None:
-    res = model.predict(_t(val.obs), _t(val.act)) - _t(val.next_obs)
+    as_model = lambda x: torch.as_tensor(np.asarray(x), dtype=model.dtype)  # noqa: E731
+    res = model.predict(as_model(val.obs), as_model(val.act)) - as_model(val.next_obs)
     std = res.pow(2).mean(0).sqrt() if len(val) else torch.ones(model.obs_dim)
     # A perfectly predicted feature would give beta_i = 0 in a calibrated shield: floor it.
     model.set_statistics(residual_std=torch.clamp(std, min=1e-6) if len(val) else std)
@@ -254,16 +255,27 @@ def _set_disagreement_ref(model: EnsembleDynamics, val: Transitions) -> None:
     model.disagreement_ref.copy_(torch.quantile(d, 0.99))
 
 
-def fit(kind: str, train: Transitions, val: Transitions, seed: int = 0, config: FitConfig | None = None
-        ) -> tuple[DynamicsModel, dict]:
+def fit(kind: str, train: Transitions, val: Transitions, seed: int = 0, config: FitConfig | None = None,
+        task: str | None = None) -> tuple[DynamicsModel, dict]:
     """Fit a model of ``kind`` on ``train``, selecting by ``val``; returns the model and a training log.
 
-    The model is in eval mode. Normalisation statistics come from ``train`` only.
+    The model is in eval mode. Normalisation statistics come from ``train`` only. ``sim`` (needs ``task``)
+    learns nothing: it takes the data's statistics (the initial observations' mean and spread, the first
+    step's guess) and its validation residual, as every model does.
     """
     if kind not in KINDS:
         raise ValueError(f"unknown dynamics kind {kind!r}: expected one of {', '.join(KINDS)}")
     _check_data(train, val)
     cfg = config or FitConfig()
+    if kind == "sim":
+        if task is None:
+            raise ValueError("dynamics kind 'sim' steps the task's MuJoCo model: pass task=<the data's task>")
+        from osrl_arena.dynamics.sim import SimDynamics
+
+        sim = SimDynamics(task)
+        _set_data_statistics(sim, train)
+        _set_residual_std(sim, val if len(val) else train)
+        return sim.eval(), {"method": "the simulator (nothing fitted)"}
     if kind == "linear":
         return fit_linear(train, val).eval(), {"method": "least squares"}
     gen = torch.Generator().manual_seed(int(seed))

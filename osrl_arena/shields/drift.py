@@ -10,7 +10,7 @@ This shield keeps per-row memory (one row per env row of ``reset(seeds)``) and a
 
 * **Anchor.** The chain x'_t = f(x'_{t-1}, a_{t-1}) rolled forward from the last observation it trusted
   (the anchor) with the victim's actions since. At age j (steps since the anchor) it fires iff
-  ``||(x~_t - x'_t) / (c * sigma_j)|| > 1``, with ``sigma_j`` (N,) the RMS of the model's clean open-loop
+  ``||(x~_t - x'_t) / (c * sigma_j)|| > 1`` (linf, or l2 for both ``l2`` and ``l2sq``), with ``sigma_j`` (N,) the RMS of the model's clean open-loop
   j-step error per feature and c one calibrated multiplier. Every k steps the chain re-anchors on x~_t if
   no test fired that step; otherwise it rolls on, up to ``max_age`` steps (then it re-anchors on x~_t
   anyway, so that a run of clean false alarms cannot lock the shield onto a drifting chain forever).
@@ -58,8 +58,7 @@ import torch
 
 from osrl_arena.dynamics.models import DynamicsModel
 from osrl_arena.errors import ConfigError
-from osrl_arena.rows import blocked
-from osrl_arena.shields.osrl import OSRLShield, exceed_score
+from osrl_arena.shields.osrl import OSRLShield, exceed_score, model_forward
 
 #: Floor of the anchor scale, raw units: a feature the model predicts exactly on clean data is still
 #: compared at a tolerance float rounding cannot trip.
@@ -183,6 +182,12 @@ class DriftShield(OSRLShield):
         rows = np.asarray(rows, dtype=np.int64)
         self._chain[rows], self._age[rows], self._S[rows] = 0.0, 0, 0.0
 
+    @property
+    def anchor_norm(self) -> str:
+        """The anchor test's norm: the shield's, except ``l2`` for ``l2sq`` (its scale ``c * sigma_j`` is an RMS
+        error, a radius: ``sum (d / (c sigma))^2 > 1`` is the l2 test ``||d / (c sigma)|| > 1``)."""
+        return "l2" if self.norm == "l2sq" else self.norm
+
     def _beta_c(self) -> np.ndarray:
         n = self._spec().obs_dim
         rule = self.beta if self.beta_c_rule is None else self.beta_c_rule
@@ -202,13 +207,11 @@ class DriftShield(OSRLShield):
         # One blocked forward for all rows: the 1-step inputs (last output) and the chains.
         inputs = np.concatenate([last, self._clip(self._chain)])
         acts = np.concatenate([act, act])
-        pred = blocked(
-            self.dynamics.predict,
-            torch.as_tensor(inputs, dtype=torch.float32),
-            torch.as_tensor(acts, dtype=torch.float32),
+        pred = model_forward(
+            self.dynamics, inputs, acts,
             row_ids=np.r_[np.arange(n), np.arange(n)],  # each row's 1-step and chain inputs at its own position
         )
-        pred = self._clip(pred.double().numpy())
+        pred = self._clip(pred)
         xhat, chain = pred[:n], pred[n:]
         if first.any():
             init = self._clip(self.dynamics.init_obs_mean.double().numpy()[None])[0]
@@ -248,7 +251,7 @@ class DriftShield(OSRLShield):
         fire_cusum = (S > self.h) & ~first
         if np.isfinite(self.anchor_c):
             scale = self.anchor_c * self.sigma[np.clip(age, 1, self.max_age) - 1]
-            fire_anchor = (exceed_score(diff_chain, scale, self.norm) > 1.0) & ~first
+            fire_anchor = (exceed_score(diff_chain, scale, self.anchor_norm) > 1.0) & ~first
         else:
             fire_anchor = np.zeros(n, dtype=bool)
         fire = fire_step | fire_cusum | fire_anchor
@@ -302,8 +305,8 @@ def rollout_sigma(dynamics: DynamicsModel, trace: list[tuple[np.ndarray, ...]], 
                 break
             # z[:, t] = the j-step prediction of x_{t+j} from x_t
             nxt = dynamics.predict(
-                torch.as_tensor(z[:, : T - j].reshape(-1, N), dtype=torch.float32),
-                torch.as_tensor(A[:, j:].reshape(-1, A.shape[2]), dtype=torch.float32),
+                torch.as_tensor(z[:, : T - j].reshape(-1, N), dtype=dynamics.dtype),
+                torch.as_tensor(A[:, j:].reshape(-1, A.shape[2]), dtype=dynamics.dtype),
             ).double().numpy().reshape(E, T - j, N)
             z = nxt
             ok = valid[:, j:]

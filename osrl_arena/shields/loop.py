@@ -133,7 +133,9 @@ def calibrate_beta(
     from its own output), so alarms cascade: a quantile of the open-loop 1-step residual underestimates
     the rate. ``scale`` defaults to the model's per-feature 1-step ``residual_std`` and ``scale_first`` to
     the spread of initial observations ``init_obs_std`` (the first step's guess is the mean initial
-    observation), so both thresholds are the same multiple s of their step's error scale. Bisection is
+    observation), so both thresholds are the same multiple s of their step's error scale (squared for an
+    ``l2sq`` shield, whose beta bounds a squared residual: it fires where the l2 shield of threshold
+    ``sqrt(s)`` times those scales does). Bisection is
     geometric on s, after bracketing by doubling/halving from s = 1; the returned s met the target on the
     calibration episodes.
 
@@ -145,10 +147,14 @@ def calibrate_beta(
         raise ValueError(f"target_fpr must be in (0, 1), got {target_fpr}")
     if episodes < 1 or iterations < 0:
         raise ValueError(f"episodes must be >= 1 and iterations >= 0, got {episodes} and {iterations}")
+    # Both scales are error sizes (radii); an l2sq shield's beta bounds a squared residual: square them.
+    from osrl_arena.shields.osrl import score_radii_inverse
+
+    norm = getattr(shield, "norm", "linf")
     if scale is None:
-        scale = shield.dynamics.residual_std.double().numpy()
+        scale = score_radii_inverse(shield.dynamics.residual_std.double().numpy(), norm)
     if scale_first is None:
-        scale_first = shield.dynamics.init_obs_std.double().numpy()
+        scale_first = score_radii_inverse(shield.dynamics.init_obs_std.double().numpy(), norm)
     scale, scale_first = np.asarray(scale, dtype=np.float64), np.asarray(scale_first, dtype=np.float64)
     arenas = make_arenas(task, episodes, max_episode_steps=max_episode_steps)
     seeds = _seeds(seed, episodes)

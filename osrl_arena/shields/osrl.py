@@ -7,10 +7,14 @@ memory of its own: under a sustained attack it rolls forward from its own predic
 with x_{t-1} the input the policy last acted on) and re-synchronises as soon as x~ falls back within beta.
 
 Detection (Algorithm 2, line 8): with d = x~_t - x^_t and beta (a scalar or one value per feature),
-fire iff ``||d / beta|| > 1`` in the chosen norm. ``beta="eps/2"`` is half the eps of each feature in the
-arena's eps unit (:func:`eps_half`): with ``eps_unit="scale"`` the residual is compared per feature in units
-of the victim's fixed scale, as the paper did with SA_DDPG's ``state_std``. For a scalar beta this is ``||d|| > beta``; with ``linf``
-and per-feature beta it is "some |d_i| > beta_i". When it fires the shield outputs x^_t, else x~_t; the
+fire iff the score of :func:`exceed_score` is > 1: ``linf`` ``max_i |d_i| / beta_i``, ``l2``
+``||d / beta||_2``, ``l2sq`` ``sum_i d_i^2 / beta_i`` (Sec. 3.2's "squared L2": beta bounds a squared
+distance). ``beta="eps/2"`` is half the eps in the arena's eps unit (:func:`eps_half`): with
+``eps_unit="scale"`` the residual is compared in units of the victim's fixed scale, as the paper did with
+SA_DDPG's ``state_std`` (``linf``: some ``|d_i| / scale_i > eps/2``; ``l2sq``: ``sum_i (d_i / scale_i)^2 >
+eps/2`` over the features of nonzero scale). For a scalar beta ``linf``/``l2`` fire iff ``||d|| > beta``,
+``l2sq`` iff ``||d||_2^2 > beta``; the undetected region is a box (``linf``) or an axis-aligned ellipsoid
+with radii :func:`score_radii` (``l2``, ``l2sq``). When it fires the shield outputs x^_t, else x~_t; the
 output is always clipped into the spec's [low, high] and is always finite.
 
 First step (flag = 1): there is no previous step to predict from. With ``first_step="mean"`` (default)
@@ -47,37 +51,84 @@ from osrl_arena.errors import ArtifactError, ConfigError
 from osrl_arena.rows import blocked
 from osrl_arena.shields.loop import calibrate_beta
 
-NORMS = ("linf", "l2")
+NORMS = ("linf", "l2", "l2sq")
 FIRST_STEP = ("mean", "passthrough")
 REPLACE = ("prediction", "projected")
 
 
-def exceed_score(diff: np.ndarray, beta: np.ndarray, norm: str) -> np.ndarray:
-    """``||diff / beta||`` per row, (B, N) and (N,) -> (B,); the shield fires where it is > 1.
+def score_radii(beta: np.ndarray | float, norm: str, level: float | np.ndarray = 1.0) -> np.ndarray:
+    """Per-feature radii of the region ``{d : score(d) <= level}`` of :func:`exceed_score` (a box for
+    ``linf``, an axis-aligned ellipsoid for ``l2`` and ``l2sq``): ``level * beta`` for ``linf`` and ``l2``,
+    ``sqrt(level * beta)`` for ``l2sq`` (whose beta bounds a squared residual). ``level`` may be (B, 1)."""
+    b = np.asarray(beta, dtype=np.float64) * level
+    return np.sqrt(b) if norm == "l2sq" else b
 
-    A feature with beta_i = 0 scores inf when diff_i != 0 and 0 when it is 0. Non-finite diffs score inf.
+
+def score_radii_inverse(radii: np.ndarray, norm: str) -> np.ndarray:
+    """The beta whose :func:`score_radii` are ``radii``: ``radii`` itself, squared for ``l2sq``."""
+    r = np.asarray(radii, dtype=np.float64)
+    return np.square(r) if norm == "l2sq" else r
+
+
+def exceed_score(diff: np.ndarray, beta: np.ndarray, norm: str) -> np.ndarray:
+    """The detection score per row, (B, N) and (N,) or (B, N) -> (B,); the shield fires where it is > 1.
+
+    ``linf``: ``max_i |d_i| / beta_i``; ``l2``: ``sqrt(sum_i (d_i / beta_i)^2)``; ``l2sq``: ``sum_i d_i^2 /
+    beta_i`` (the squared L2 of the paper's Sec. 3.2: with a scalar beta, ``||d||^2 > beta`` fires; with
+    ``beta_i = beta * unit_i^2``, ``sum_i (d_i / unit_i)^2 > beta``). A feature with beta_i = 0 scores inf when
+    d_i != 0 and 0 when it is 0; one with beta_i = inf is not compared. Non-finite diffs score inf.
     """
     a = np.abs(diff)
+    r = score_radii(beta, norm)
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(beta > 0, a / np.where(beta > 0, beta, 1.0), np.where(a > 0, np.inf, 0.0))
+        ratio = np.where(r > 0, a / np.where(r > 0, r, 1.0), np.where(a > 0, np.inf, 0.0))
     ratio = np.where(np.isfinite(a), ratio, np.inf)
     if norm == "linf":
         return ratio.max(axis=-1)
     with np.errstate(over="ignore"):
-        return np.sqrt(np.square(ratio).sum(axis=-1))
+        sq = np.square(ratio).sum(axis=-1)
+    return sq if norm == "l2sq" else np.sqrt(sq)
 
 
-def eps_half(spec: ArenaSpec) -> np.ndarray:
-    """beta = eps/2 per feature, in the spec's eps unit: ``|d_i| / unit_i > eps/2`` on some feature fires.
+def model_forward(dynamics: DynamicsModel, obs: np.ndarray, act: np.ndarray, row_ids: np.ndarray | None = None) -> np.ndarray:
+    """``dynamics.predict`` of a batch, float64 (n, N): in the model's dtype, and in fixed row blocks
+    (:func:`osrl_arena.rows.blocked`, so a row's bits do not depend on the batch) unless the model computes
+    each row alone (``rows_independent``: the ``sim`` model, which needs no padding rows)."""
+    dtype = getattr(dynamics, "dtype", torch.float32)
+    o, a = torch.as_tensor(obs, dtype=dtype), torch.as_tensor(act, dtype=dtype)
+    if getattr(dynamics, "rows_independent", False):
+        pred = dynamics.predict(o, a)
+    else:
+        pred = blocked(dynamics.predict, o, a, row_ids=row_ids)
+    return pred.double().numpy()
 
-    Since the spec's eps is ``eps_in_units * unit``, this is ``spec.eps / 2`` per feature, except that a feature
-    whose unit is 0 (never perturbed: SA_DDPG's zero-std features) is not compared at all (beta inf): its
-    scaled residual is undefined, and no attack can move it.
+
+def eps_half(spec: ArenaSpec, norm: str = "linf") -> np.ndarray:
+    """beta = eps/2 in the spec's eps unit, per feature.
+
+    ``linf`` and ``l2``: ``spec.eps / 2`` per feature, so ``|d_i| / unit_i > eps/2`` on some feature fires
+    (``linf``; since the spec's eps is ``eps_in_units * unit``). ``l2sq``: ``(eps/2) * unit_i^2``, so that the
+    squared L2 of the scaled residual, ``sum_i (d_i / unit_i)^2``, is compared with eps/2 (the issue-27 reading
+    of the paper's Sec. 3.2 "squared L2" with its Sec. 4 beta = eps/2); this needs one eps for every feature.
+    A feature whose unit is 0 (never perturbed: SA_DDPG's zero-std features) is not compared at all (beta
+    inf): its scaled residual is undefined, and no attack can move it.
     """
-    beta = np.asarray(spec.eps, dtype=np.float64) / 2.0
-    if spec.unit is not None:
-        beta = np.where(np.asarray(spec.unit) > 0, beta, np.inf)
-    return beta
+    eps = np.broadcast_to(np.asarray(spec.eps, dtype=np.float64), (spec.obs_dim,))
+    unit = np.ones(spec.obs_dim) if spec.unit is None else np.asarray(spec.unit, dtype=np.float64)
+    if norm == "l2sq":
+        live = unit > 0
+        in_units = eps[live] / unit[live]
+        if in_units.size and not np.allclose(in_units, in_units[0], rtol=1e-9, atol=0.0):
+            raise ConfigError(
+                f"beta='eps/2' with norm 'l2sq' compares one squared distance with one eps/2, but this arena's eps "
+                f"differs per feature ({in_units.min():g} to {in_units.max():g} in {spec.eps_unit} units); give one "
+                "eps for all features, or pass beta as a number or an (N,) array"
+            )
+        half = (in_units[0] if in_units.size else 0.0) / 2.0
+        beta = half * np.square(unit)
+    else:
+        beta = eps / 2.0
+    return np.where(unit > 0, beta, np.inf)
 
 
 class OSRLShield(BaseAgent):
@@ -90,7 +141,8 @@ class OSRLShield(BaseAgent):
         beta_first: the threshold of first-step rows: None (= beta), ``"init-spread"`` (per feature the larger of
             beta and twice the spread ``init_obs_std`` of the data's initial observations: the guess x^_0 errs by
             the initial-state noise, which beta = eps/2 in the paper's units can be below), a number or an (N,) array.
-        norm: ``"linf"`` (default) or ``"l2"``.
+        norm: ``"linf"`` (default), ``"l2"`` or ``"l2sq"`` (:func:`exceed_score`; for ``l2sq`` a number or array
+            beta bounds the squared residual, and ``"init-spread"`` squares the spread).
         first_step: ``"mean"`` (compare with the data's mean initial observation) or ``"passthrough"``.
         replace: ``"prediction"`` (paper) or ``"projected"`` (onto the eps-box around x~).
         gate: None, a number, or ``"auto"``: the ensemble gate (a model with ``disagreement``).
@@ -105,6 +157,7 @@ class OSRLShield(BaseAgent):
     Version History (behaviour changes bump the presets of :mod:`osrl_arena.shields.presets`):
 
     * v1: initial version.
+    * (no version bump) norm ``l2sq`` added; ``linf`` and ``l2`` unchanged.
     """
 
     role = "shield"
@@ -176,7 +229,7 @@ class OSRLShield(BaseAgent):
             )
         rule = self.beta_rule
         if isinstance(rule, str) and rule == "eps/2":
-            self.beta = eps_half(spec)
+            self.beta = eps_half(spec, self.norm)
         elif isinstance(rule, str) and rule == "calibrated":
             if spec.task not in self._calibrated:
                 if self.calibration_victim is None:
@@ -195,7 +248,7 @@ class OSRLShield(BaseAgent):
         if not (isinstance(rule, str) and rule == "calibrated"):
             first = self.beta_first_rule
             if isinstance(first, str):  # "init-spread": beta, or twice the spread of initial states where wider
-                spread = 2.0 * self.dynamics.init_obs_std.double().numpy()
+                spread = score_radii_inverse(2.0 * self.dynamics.init_obs_std.double().numpy(), self.norm)
                 self.beta_first = np.maximum(np.broadcast_to(self.beta, (spec.obs_dim,)), spread)
             else:
                 self.beta_first = self.beta if first is None else self._threshold("beta_first", first, spec)
@@ -229,8 +282,7 @@ class OSRLShield(BaseAgent):
             last = np.nan_to_num(last, nan=0.0)
         last = np.clip(np.clip(last, -1e30, 1e30), spec.low, spec.high)
         act = np.clip(act if np.isfinite(act).all() else np.nan_to_num(act, nan=0.0), spec.act_low, spec.act_high)
-        pred = blocked(self.dynamics.predict, torch.as_tensor(last, dtype=torch.float32), torch.as_tensor(act, dtype=torch.float32))
-        pred = pred.double().numpy()
+        pred = model_forward(self.dynamics, last, act)
         first = spec.first_step(obs)
         if first.any():
             pred[first] = self.dynamics.init_obs_mean.double().numpy()

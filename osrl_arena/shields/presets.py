@@ -17,7 +17,19 @@ preset                      model       norm     beta            replace       n
 ``osrl-drift``              mlp         linf     1% clean FPR    anchored      + k-step anchor and CUSUM (drift.py)
 ``osrl-drift-paper``        mlp         linf     eps/2           anchored      the same tests, osrl-paper-v2's beta
 ``osrl-drift-projected``    mlp         linf     1% clean FPR    projected     osrl-drift, output in [x~-eps, x~+eps]
+``osrl-paper-l2sq``         mlp         l2sq     eps/2           prediction    osrl-paper-v2 with Sec. 3.2's squared
+                                                                               L2: sum_i (d_i/scale_i)^2 > eps/2
+``osrl-sim``                sim         linf     eps/2           prediction    osrl-paper-v2 with the exact model
+``osrl-drift-projected-sim`` sim        linf     1% clean FPR    projected     osrl-drift-projected, exact model
 ==========================  ==========  =======  ==============  ============  =====================================
+
+``osrl-paper-l2sq`` and ``osrl-sim`` take ``osrl-paper`` apart (issue 27): the first changes only the
+detection distance (the paper's Sec. 3.2 names the squared L2; its Sec. 3.4 writes ``|x - x^| > beta``, which
+``osrl-paper`` reads per feature), the second only the model: ``sim``
+(:class:`~osrl_arena.dynamics.sim.SimDynamics`), the task's own MuJoCo model stepped from the observation,
+exact wherever the observation determines the state, so its clean false alarms and its roll-forward error
+are (nearly) zero. It bounds what any OSRL-style model can do, and is a real defence wherever a simulator of
+the system exists (a digital twin). Its card is ``dyn-<victim>-sim`` (``train-dynamics --kind sim``).
 
 ``osrl-multistep`` and ``osrl-projected`` are beyond the paper; both attack the compounding error its
 Section 5 blames for OSRL's losses under high attack rates. The three ``drift`` presets
@@ -65,8 +77,8 @@ class ShieldPreset:
         name: the preset's name (without version).
         version: bumped when behaviour changes.
         defence: ``"osrl"``, ``"drift"`` (:class:`~osrl_arena.shields.drift.DriftShield`) or ``"passthrough"``.
-        model: dynamics kind (``linear``, ``mlp``, ``ensemble``, ``multistep``); unused by passthrough.
-        norm: ``linf`` or ``l2``.
+        model: dynamics kind (``linear``, ``mlp``, ``ensemble``, ``multistep``, ``sim``); unused by passthrough.
+        norm: ``linf``, ``l2`` or ``l2sq`` (:func:`~osrl_arena.shields.osrl.exceed_score`).
         beta: ``"eps/2"``, ``"calibrated"`` or a number.
         target_fpr: the clean false-positive rate of a calibrated beta.
         first_step: ``mean`` or ``passthrough`` (see :class:`OSRLShield`).
@@ -143,6 +155,10 @@ PRESETS: dict[str, ShieldPreset] = {
         ShieldPreset("osrl-drift", defence="drift", beta="calibrated"),
         ShieldPreset("osrl-drift-paper", defence="drift", beta_first="init-spread"),
         ShieldPreset("osrl-drift-projected", defence="drift", beta="calibrated", replace="projected"),
+        # Issue 27: the detection distance and the exact model, each apart.
+        ShieldPreset("osrl-paper-l2sq", norm="l2sq", beta_first="init-spread"),
+        ShieldPreset("osrl-sim", model="sim", beta_first="init-spread"),
+        ShieldPreset("osrl-drift-projected-sim", defence="drift", model="sim", beta="calibrated", replace="projected"),
     )
 }
 
