@@ -176,3 +176,33 @@ def test_zero_where_not_allowed_against_a_drift_shield():
         out = shield.act(np.column_stack([x + spec.eps * a, x, np.zeros((16, spec.act_dim)), np.full(16, float(t == 0))]))
         attacker.observe({"shielded_obs": out, "victim_action": np.zeros((16, spec.act_dim))})
     arena.close()
+
+
+@pytest.mark.parametrize("norm", ["l2", "l2sq"])
+def test_inside_every_ellipsoid_of_an_l2_drift_shield(norm):
+    # An l2 / l2sq drift shield's tests are ellipsoids (1-step and CUSUM around x^, the anchor's around the
+    # chain): wherever the truth passes them (the attacker's anchor), no test fires on what it sends, and it
+    # does perturb (nonzero on most such steps, inside the eps-ball).
+    from osrl_arena import play_episode
+    from osrl_arena.attacks import make_attacker
+    from osrl_arena.env import ArenaEnv
+    from osrl_arena.shields.presets import make_shield
+
+    victim = _shipped()
+    arena = ArenaEnv(task="InvertedPendulum-v5", eps=1.5, max_episode_steps=100)
+    victim.setup(arena.spec)
+    log: list[dict] = []
+    for seed in range(3):
+        shield = make_shield("osrl-drift-projected", VICTIM)
+        shield.norm = norm  # the card's thresholds, read as this norm's (l2sq: squared distances)
+        attacker = make_attacker("drift-aware", victim, shield=shield)
+        shield.setup(arena.spec)
+        attacker.setup(arena.spec)
+        _instrumented(attacker, shield, log)
+        play_episode(attacker, shield, victim, seed=seed, env=arena)
+    arena.close()
+    feasible = [s for s in log if not s["empty"]]
+    assert len(feasible) >= len(log) / 2
+    assert not any(s["fired"] for s in feasible), [i for i, s in enumerate(log) if s["fired"] and not s["empty"]]
+    a = np.array([s["a"] for s in feasible])
+    assert np.abs(a).max() <= 1.0 and (np.abs(a).max(axis=1) > 0).mean() > 0.5

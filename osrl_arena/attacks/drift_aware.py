@@ -34,7 +34,8 @@ outside it: the shield fires whatever the attacker does) the row gets the plain 
 detected; with ``replace="projected"`` the perturbation still moves the shield's output).
 
 Against a plain OSRL shield it is :class:`ShieldAware` (its only test is the 1-step one); against
-passthrough plain PGD. ``linf`` shields only (the drift presets' norm). Deterministic and batched (one
+passthrough plain PGD. Against an ``l2`` or ``l2sq`` drift shield the tests are ellipsoids, whose
+intersection is no box: :meth:`DriftAware._act_ellipsoids` (PGD retracted toward the truth into every one). Deterministic and batched (one
 forward per step for the boxes, at the rows the shield uses: the same bits as its own).
 """
 
@@ -44,9 +45,14 @@ from typing import Any
 
 import numpy as np
 
-from osrl_arena.attacks.common import ball_box, finalize, split_attacker_obs
-from osrl_arena.attacks.shield_aware import ShieldAware
+from osrl_arena.attacks.common import ball_box, finalize, projected_ascent, random_start, repair, split_attacker_obs
+from osrl_arena.attacks.shield_aware import ShieldAware, clip_box, clip_then_retract
 from osrl_arena.errors import ArenaError, ConfigError
+from osrl_arena.shields.osrl import NORMS, score_radii
+
+
+def _then(f, g):
+    return lambda a: g(f(a))
 
 CUSUM_MODES = ("budget", "hold")
 
@@ -71,13 +77,12 @@ class DriftAware(ShieldAware):
         self.cusum = cusum
         self.drift_shield = callable(getattr(shield, "step_predictions", None)) and hasattr(shield, "_chain")
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        if not self.drift_shield:
-            return super().act(obs)
+    def _shield_state(self, obs: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(x, allowed, u, first, xhat, chain)`` of this step: the shield's own predictions for it."""
         spec = self._spec()
         sh = self.shield
-        if str(sh.norm) != "linf":
-            raise ConfigError(f"drift-aware supports linf drift shields only, got norm {sh.norm!r}")
+        if str(sh.norm) not in NORMS:
+            raise ConfigError(f"shield.norm must be one of {NORMS}, got {sh.norm!r}")
         x, allowed = split_attacker_obs(obs, spec, type(self).__name__)
         n, dim = x.shape
         u = self.draw(n)
@@ -92,6 +97,17 @@ class DriftAware(ShieldAware):
         # The shield's own preprocessing of its inputs (DriftShield.act), then its own forward.
         act = np.clip(np.nan_to_num(np.asarray(act, dtype=np.float64), nan=0.0), spec.act_low, spec.act_high)
         xhat, chain = sh.step_predictions(np.asarray(last, dtype=np.float64), act, first)
+        return x, allowed, u, first, xhat, chain
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if not self.drift_shield:
+            return super().act(obs)
+        if str(self.shield.norm) != "linf":
+            return self._act_ellipsoids(obs)
+        spec = self._spec()
+        sh = self.shield
+        x, allowed, u, first, xhat, chain = self._shield_state(obs)
+        n, dim = x.shape
         lo, hi = self.test_box(xhat, chain, first)
         # As a centre and radius (ShieldAware's box form): NaN centre = unchecked (plain PGD in the eps-box).
         centre, radius = 0.5 * (lo + hi), 0.5 * (hi - lo)
@@ -151,6 +167,82 @@ class DriftAware(ShieldAware):
             scale = sh.anchor_c * sh.sigma[np.clip(age, 1, sh.max_age) - 1]
             cut(chain, scale, later)
         return lo, hi
+
+    def test_ellipsoids(self, xhat: np.ndarray, chain: np.ndarray, first: np.ndarray) -> list[tuple[np.ndarray, ...]]:
+        """An l2/l2sq drift shield's tests as ellipsoids: per test ``(centre, radii, rows)`` ((n, N), (n, N),
+        (n,)), no test firing where ``||(x~ - centre) / radii||_2 <= 1`` on its rows (radii inf: not compared).
+        The 1-step and CUSUM tests are the shield's norm (radii :func:`~osrl_arena.shields.osrl.score_radii`),
+        the anchor test is l2 for both (its scale is a radius)."""
+        sh = self.shield
+        n = len(first)
+        norm = str(sh.norm)
+        checked = ~first if sh.first_step == "passthrough" else np.ones(n, dtype=bool)
+        tests = [(xhat, score_radii(sh._beta(first), norm), checked)]
+        later = ~first
+        if np.isfinite(sh.h):
+            tau = sh.drift + (sh.h - sh._S) if self.cusum == "budget" else np.full(n, sh.drift)
+            on = later & (tau < sh.cap)
+            tests.append((xhat, score_radii(sh._beta_c()[None, :], norm, np.maximum(tau, 0.0)[:, None]), on))
+        if np.isfinite(sh.anchor_c):
+            scale = sh.anchor_c * sh.sigma[np.clip(sh._age + 1, 1, sh.max_age) - 1]
+            tests.append((chain, scale, later))
+        return tests
+
+    def _act_ellipsoids(self, obs: np.ndarray) -> np.ndarray:
+        """The attack on an ``l2`` or ``l2sq`` drift shield: PGD in the eps-box, each iterate pulled toward the
+        truth (a = 0) along the segment until it is inside every test's ellipsoid (each shrunk by the margin).
+
+        The truth is the anchor of that retraction, so a row is attacked only where the truth itself passes
+        every test (conservative: the intersection can be non-empty while the truth lies outside it; such
+        rows get the plain eps-box PGD, as empty rows do, and are detected). Sequential retraction toward one
+        feasible point keeps each earlier constraint (the sets are convex and contain the truth). ``shrink``
+        pulls the result toward the truth, and anchoring steps (``anchor_clean``) play the truth itself.
+        """
+        spec = self._spec()
+        sh = self.shield
+        x, allowed, u, first, xhat, chain = self._shield_state(obs)
+        n, dim = x.shape
+        eps = np.broadcast_to(np.asarray(spec.eps, dtype=np.float64), (dim,))
+        zero = np.zeros((n, dim))
+        parts = []  # (centre, weights 1/r, radius bound rho) per test; rho inf where the test is off
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            for centre, radii, rows in self.test_ellipsoids(xhat, chain, first):
+                w = np.where(np.isfinite(radii), 1.0 / np.where(radii > 0, radii, 1.0), 0.0)
+                zero_r = (radii <= 0) & rows[:, None]
+                scale = np.where(np.isfinite(centre), np.abs(centre), 0.0) * w
+                rho = 1.0 - self.margin * (1.0 + scale.max(axis=1))
+                rho = np.where(rows, np.where(zero_r.any(axis=1), -1.0, rho), np.inf)
+                parts.append((np.where(np.isfinite(centre), centre, x), w, rho))
+            inside = np.ones(n, dtype=bool)  # the truth passes every test (within its margin)
+            for centre, w, rho in parts:
+                val = (((x - centre) * w) ** 2).sum(axis=1)
+                inside &= np.isinf(rho) | ((rho >= 0) & (val <= np.square(rho)))
+        self.empty = ~inside
+        a = np.zeros_like(x)
+        rows = np.nonzero(allowed & np.isfinite(x).all(axis=1))[0]
+        ok = np.zeros(n, dtype=bool)
+        ok[rows] = inside[rows]
+        idx = np.nonzero(ok)[0]
+        if len(idx):
+            lo, hi = ball_box(x[idx], spec)
+            project = clip_box(lo, hi)
+            for centre, w, rho in parts:
+                project = _then(project, clip_then_retract(lo, hi, zero[idx], x[idx], centre[idx], eps, w[idx], rho[idx]))
+            res = projected_ascent(
+                self._objective(), x[idx], project(random_start(u[idx], lo, hi)), project, self.steps, self.step_size,
+                fgsm_origin="start", row_ids=idx,
+            )
+            got, good = repair(project(res.a), x[idx], spec)
+            a[idx[good]] = self.shrink * got[good]
+        rest = np.nonzero(allowed & np.isfinite(x).all(axis=1) & ~inside)[0]
+        if len(rest):  # the truth trips a test: the shield fires whatever is done; plain eps-box PGD
+            a[rest] = self._attack(x[rest], np.full((len(rest), dim), np.nan), np.full((len(rest), dim), np.inf),
+                                   u[rest], "linf", row_ids=rest)
+        age = np.where(first, 0, sh._age + 1)
+        anchoring = (first | (age >= sh.k) | (age >= sh.max_age)) & ok
+        if self.anchor_clean and anchoring.any():
+            a[anchoring] = 0.0
+        return finalize(a, x, spec)
 
     def _feasible(self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """(n,) whether the test box meets the eps-box around x and the bounds."""

@@ -238,10 +238,10 @@ class ShieldAware(GradientAttack):
             return out
         x, xh, lo, hi, anchor, u = x[ok], xh[ok], lo[ok], hi[ok], anchor[ok], u[ok]
         if norm == "linf":
-            project = _clip(lo, hi)
+            project = clip_box(lo, hi)
             centers, radii = xh, b_eff[ok]
         else:
-            project = _clip_then_retract(lo, hi, anchor, x, xh, eps, w[ok], r[ok])
+            project = clip_then_retract(lo, hi, anchor, x, xh, eps, w[ok], r[ok])
             centers = radii = None
         res = projected_ascent(
             self._objective(), x, random_start(u, lo, hi), project, self.steps, self.step_size, fgsm_origin="start",
@@ -252,11 +252,12 @@ class ShieldAware(GradientAttack):
         return out
 
 
-def _clip(lo: np.ndarray, hi: np.ndarray):
+def clip_box(lo: np.ndarray, hi: np.ndarray):
+    """The projection onto the box [lo, hi] (a-units)."""
     return lambda a: np.clip(a, lo, hi)
 
 
-def _clip_then_retract(lo, hi, anchor, x, xh, eps, w, r):
+def clip_then_retract(lo, hi, anchor, x, xh, eps, w, r):
     """Clip to the box, then pull each row toward ``anchor`` (feasible) until ``||(x~ - x^) w||_2 <= r``.
 
     The set is convex and contains ``anchor``, so the feasible part of the segment is ``[0, t*]`` with
