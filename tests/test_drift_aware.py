@@ -45,14 +45,9 @@ def _instrumented(attacker, shield, log):
     attacker.act, shield.act = a_act, s_act
 
 
-# The default suite keeps osrl-drift-projected with cusum="hold"; the other five run by name
-# (pytest -m slow tests/test_drift_aware.py).
-@pytest.mark.parametrize(
-    "preset, cusum",
-    [(p, c) if (p, c) == ("osrl-drift-projected", "hold") else pytest.param(p, c, marks=pytest.mark.slow)
-     for p in PRESETS for c in ("budget", "hold")],
-)
-def test_no_test_fires_where_the_box_is_not_empty(preset, cusum):
+def _logged_episodes(preset: str, seeds, cusum: str = "budget", norm: str | None = None) -> list[dict]:
+    """Drift-aware against ``preset`` (its norm replaced by ``norm``) on InvertedPendulum, one episode per seed,
+    logged per step by :func:`_instrumented`."""
     from osrl_arena import play_episode
     from osrl_arena.attacks import make_attacker
     from osrl_arena.env import ArenaEnv
@@ -62,14 +57,28 @@ def test_no_test_fires_where_the_box_is_not_empty(preset, cusum):
     arena = ArenaEnv(task="InvertedPendulum-v5", eps=1.5, max_episode_steps=100)
     victim.setup(arena.spec)
     log: list[dict] = []
-    for seed in range(4):
+    for seed in seeds:
         shield = make_shield(preset, VICTIM)
+        if norm is not None:
+            shield.norm = norm
         attacker = make_attacker("drift-aware", victim, shield=shield, cusum=cusum)
         shield.setup(arena.spec)
         attacker.setup(arena.spec)
         _instrumented(attacker, shield, log)
         play_episode(attacker, shield, victim, seed=seed, env=arena)
     arena.close()
+    return log
+
+
+# The default suite keeps osrl-drift-projected with cusum="hold"; the other five run by name
+# (pytest -m slow tests/test_drift_aware.py).
+@pytest.mark.parametrize(
+    "preset, cusum",
+    [(p, c) if (p, c) == ("osrl-drift-projected", "hold") else pytest.param(p, c, marks=pytest.mark.slow)
+     for p in PRESETS for c in ("budget", "hold")],
+)
+def test_no_test_fires_where_the_box_is_not_empty(preset, cusum):
+    log = _logged_episodes(preset, range(4), cusum=cusum)
     feasible = [s for s in log if not s["empty"]]
     assert len(feasible) >= len(log) / 2
     assert not any(s["fired"] for s in feasible), [i for i, s in enumerate(log) if s["fired"] and not s["empty"]]
@@ -183,24 +192,8 @@ def test_inside_every_ellipsoid_of_an_l2_drift_shield(norm):
     # An l2 / l2sq drift shield's tests are ellipsoids (1-step and CUSUM around x^, the anchor's around the
     # chain): wherever the truth passes them (the attacker's anchor), no test fires on what it sends, and it
     # does perturb (nonzero on most such steps, inside the eps-ball).
-    from osrl_arena import play_episode
-    from osrl_arena.attacks import make_attacker
-    from osrl_arena.env import ArenaEnv
-    from osrl_arena.shields.presets import make_shield
-
-    victim = _shipped()
-    arena = ArenaEnv(task="InvertedPendulum-v5", eps=1.5, max_episode_steps=100)
-    victim.setup(arena.spec)
-    log: list[dict] = []
-    for seed in range(3):
-        shield = make_shield("osrl-drift-projected", VICTIM)
-        shield.norm = norm  # the card's thresholds, read as this norm's (l2sq: squared distances)
-        attacker = make_attacker("drift-aware", victim, shield=shield)
-        shield.setup(arena.spec)
-        attacker.setup(arena.spec)
-        _instrumented(attacker, shield, log)
-        play_episode(attacker, shield, victim, seed=seed, env=arena)
-    arena.close()
+    # The card's thresholds, read as this norm's (l2sq: as squared distances).
+    log = _logged_episodes("osrl-drift-projected", range(3), norm=norm)
     feasible = [s for s in log if not s["empty"]]
     assert len(feasible) >= len(log) / 2
     assert not any(s["fired"] for s in feasible), [i for i, s in enumerate(log) if s["fired"] and not s["empty"]]

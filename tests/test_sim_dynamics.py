@@ -134,3 +134,35 @@ def test_an_osrl_shield_with_the_sim_model_catches_every_perturbation_and_restor
     exact = later & ~sim.inexact(tr["true_obs"])
     assert exact.sum() > 5
     np.testing.assert_allclose(tr["shielded_obs"][exact], tr["true_obs"][exact], rtol=0, atol=1e-9)
+
+
+def test_unsure_pass_leaves_the_rows_the_model_flags_untested():
+    # Walker2d under random actions clips its velocities: with unsure="pass" those rows (the prediction's input
+    # flagged by the model) pass x~ untested; every other row is tested as before.
+    from osrl_arena.env import ArenaEnv
+    from osrl_arena.shields.osrl import OSRLShield
+
+    task = "Walker2d-v5"
+    obs, act, nxt = random_transitions(task, 120, seed=1)
+    sim = SimDynamics(task)
+    arena = ArenaEnv(task=task, eps=0.01)
+    spec = arena.spec
+    arena.close()
+    n = len(obs)
+    x_tilde = nxt + 0.02  # every feature off by 2 eps: any tested row fires
+    shield_obs = np.column_stack([x_tilde, obs, act, np.zeros(n)])
+    fired = {}
+    for unsure in ("check", "pass"):
+        shield = OSRLShield(sim, "eps/2", unsure=unsure, task=task)
+        shield.setup(spec)
+        shield.reset(list(range(n)))
+        shield.act(shield_obs)
+        fired[unsure] = shield.detected.copy()
+    flagged = sim.inexact(obs)
+    assert flagged.any() and (~flagged).any()
+    assert fired["check"].all()
+    np.testing.assert_array_equal(fired["pass"], ~flagged)
+    with pytest.raises(ConfigError, match="needs a model that flags"):
+        from osrl_arena.dynamics import LinearDynamics
+
+        OSRLShield(LinearDynamics(2, 1), unsure="pass")

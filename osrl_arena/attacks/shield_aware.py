@@ -31,7 +31,8 @@ shield's own arithmetic cannot tip a row over. Rows whose checked beta has a zer
 under l2 (the only feasible value there is ``x^`` itself).
 
 Reads of the shield at every step (it may calibrate beta in ``setup``): ``beta``, ``beta_first``
-(optional), ``norm``, ``first_step`` (optional). Needs from the arena: ``observe(info)`` after the victim's
+(optional), ``norm``, ``first_step`` (optional), ``unsure`` (optional: with ``"pass"``, the rows of
+``unreliable(shield_obs)`` are unchecked, plain PGD). Needs from the arena: ``observe(info)`` after the victim's
 turn with ``info["shielded_obs"]`` (n, N) and ``info["victim_action"]`` (n, M) (the arena's infos).
 """
 
@@ -175,6 +176,8 @@ class ShieldAware(GradientAttack):
             shield_obs = np.column_stack([np.zeros((n, dim)), last_out, last_act, first.astype(np.float64)])
             xhat = np.array(self.shield.predict(shield_obs), dtype=np.float64)
             unchecked = first if getattr(self.shield, "first_step", "mean") == "passthrough" else np.zeros(n, bool)
+            if getattr(self.shield, "unsure", "check") == "pass":  # rows the shield does not test (its model is unsure)
+                unchecked = unchecked | (self.shield.unreliable(shield_obs) & ~first)
         else:
             dyn = self.shield.dynamics
             with torch.no_grad():

@@ -54,6 +54,7 @@ from osrl_arena.shields.loop import calibrate_beta
 NORMS = ("linf", "l2", "l2sq")
 FIRST_STEP = ("mean", "passthrough")
 REPLACE = ("prediction", "projected")
+UNSURE = ("check", "pass")
 
 
 def score_radii(beta: np.ndarray | float, norm: str, level: float | np.ndarray = 1.0) -> np.ndarray:
@@ -146,6 +147,10 @@ class OSRLShield(BaseAgent):
         first_step: ``"mean"`` (compare with the data's mean initial observation) or ``"passthrough"``.
         replace: ``"prediction"`` (paper) or ``"projected"`` (onto the eps-box around x~).
         gate: None, a number, or ``"auto"``: the ensemble gate (a model with ``disagreement``).
+        unsure: ``"check"`` (default: test every row) or ``"pass"``: rows whose prediction the model itself
+            flags as unreliable (``dynamics.inexact(input)``: the ``sim`` model where the observation clips a
+            velocity or loses an angle's turn) are not tested, x~ passes. Beyond the paper; it opens those
+            rows to any attack, and closes the cascade of false alarms an inexact prediction starts.
         target_fpr: the clean closed-loop firing rate a calibrated beta aims at.
         calibration_victim, calibration_episodes, calibration_seed: the clean episodes of calibration.
         task: the task the model was trained on; ``setup`` refuses another.
@@ -172,6 +177,7 @@ class OSRLShield(BaseAgent):
         first_step: str = "mean",
         replace: str = "prediction",
         gate: float | str | None = None,
+        unsure: str = "check",
         target_fpr: float = 0.01,
         calibration_victim: Any = None,
         calibration_episodes: int = 20,
@@ -207,7 +213,12 @@ class OSRLShield(BaseAgent):
         self.beta: np.ndarray | float | None = None
         self.beta_first_rule = beta_first
         self.beta_first: np.ndarray | float | None = None
+        if unsure not in UNSURE:
+            raise ConfigError(f"unsure must be one of {', '.join(UNSURE)}, got {unsure!r}")
+        if unsure == "pass" and not callable(getattr(dynamics, "inexact", None)):
+            raise ConfigError(f"unsure='pass' needs a model that flags its inexact rows (kind 'sim'), got kind {dynamics.kind!r}")
         self.norm, self.first_step, self.replace, self.gate = norm, first_step, replace, gate
+        self.unsure = unsure
         self.target_fpr = float(target_fpr)
         self.calibration_victim = calibration_victim
         self.calibration_episodes, self.calibration_seed = int(calibration_episodes), int(calibration_seed)
@@ -288,6 +299,16 @@ class OSRLShield(BaseAgent):
             pred[first] = self.dynamics.init_obs_mean.double().numpy()
         return self._clip(pred)
 
+    def unreliable(self, obs: np.ndarray) -> np.ndarray:
+        """(n,) rows whose prediction the model flags as inexact (its input, the last output, is not a state
+        the observation determines); all False for a model without ``inexact``."""
+        spec = self._spec()
+        flag = getattr(self.dynamics, "inexact", None)
+        if not callable(flag):
+            return np.zeros(obs.shape[0], dtype=bool)
+        last = np.nan_to_num(np.asarray(spec.shield_last_output(obs), dtype=np.float64), nan=0.0)
+        return np.asarray(flag(np.clip(last, spec.low, spec.high)), dtype=bool)
+
     def _clip(self, x: np.ndarray) -> np.ndarray:
         spec = self._spec()
         if not np.isfinite(x).all():
@@ -317,6 +338,8 @@ class OSRLShield(BaseAgent):
         fire = score > 1.0
         if self.first_step == "passthrough":
             fire &= ~first
+        if self.unsure == "pass":
+            fire &= ~(self.unreliable(obs) & ~first)
         out = pred
         if self.replace == "projected":
             eps = np.asarray(spec.eps, dtype=np.float64)

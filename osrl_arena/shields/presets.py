@@ -4,52 +4,54 @@ A preset is a :class:`ShieldPreset` (no new classes): which defence, which dynam
 Ids are ``<name>-v<version>`` (``osrl-paper-v1``); the bare name means the latest version. A version is
 bumped whenever a preset's behaviour (hence its scores) changes, as Gymnasium does for env ids.
 
-==========================  ==========  =======  ==============  ============  =====================================
-preset                      model       norm     beta            replace       note
-==========================  ==========  =======  ==============  ============  =====================================
-``passthrough``             -           -        -               -             no defence
-``osrl-paper``              mlp         linf     eps/2           prediction    the paper (Sections 3.4, 4)
-``osrl-linear``             linear      linf     eps/2           prediction    paper's linear f (Section 3.3)
-``osrl-calibrated``         mlp         linf     1% clean FPR    prediction    beta from the dynamics card
-``osrl-ensemble``           ensemble    linf     eps/2           prediction    k=5; blends where members disagree
-``osrl-multistep``          multistep   linf     eps/2           prediction    f trained through 10-step rollouts
-``osrl-projected``          mlp         linf     eps/2           projected     x^ projected onto [x~-eps, x~+eps]
-``osrl-drift``              mlp         linf     1% clean FPR    anchored      + k-step anchor and CUSUM (drift.py)
-``osrl-drift-paper``        mlp         linf     eps/2           anchored      the same tests, osrl-paper-v2's beta
-``osrl-drift-projected``    mlp         linf     1% clean FPR    projected     osrl-drift, output in [x~-eps, x~+eps]
-``osrl-paper-l2sq``         mlp         l2sq     eps/2           prediction    osrl-paper-v2 with Sec. 3.2's squared
-                                                                               L2: sum_i (d_i/scale_i)^2 > eps/2
-``osrl-sim``                sim         linf     eps/2           prediction    osrl-paper-v2 with the exact model
-``osrl-drift-projected-sim`` sim        linf     1% clean FPR    projected     osrl-drift-projected, exact model
-==========================  ==========  =======  ==============  ============  =====================================
+============================  ==========  =======  ==============  ============  =====================================
+preset                        model       norm     beta            replace       note
+============================  ==========  =======  ==============  ============  =====================================
+``passthrough``               -           -        -               -             no defence
+``osrl-paper``                mlp         linf     eps/2           prediction    the paper (Sections 3.4, 4)
+``osrl-linear``               linear      linf     eps/2           prediction    paper's linear f (Section 3.3)
+``osrl-calibrated``           mlp         linf     1% clean FPR    prediction    beta from the dynamics card
+``osrl-ensemble``             ensemble    linf     eps/2           prediction    k=5; blends where members disagree
+``osrl-multistep``            multistep   linf     eps/2           prediction    f trained through 10-step rollouts
+``osrl-projected``            mlp         linf     eps/2           projected     x^ projected onto [x~-eps, x~+eps]
+``osrl-drift``                mlp         linf     1% clean FPR    anchored      + k-step anchor and CUSUM (drift.py)
+``osrl-drift-paper``          mlp         linf     eps/2           anchored      the same tests, osrl-paper-v2's beta
+``osrl-drift-projected``      mlp         linf     1% clean FPR    projected     osrl-drift, output in [x~-eps, x~+eps]
+``osrl-paper-l2sq``           mlp         l2sq     eps/2           prediction    osrl-paper-v2 with Sec. 3.2's squared
+                                                                                 L2: sum_i (d_i/scale_i)^2 > eps/2
+``osrl-sim``                  sim         linf     eps/2           prediction    osrl-paper-v2 with the exact model
+``osrl-sim-unsure``           sim         linf     eps/2           prediction    osrl-sim, rows the model flags as
+                                                                                 inexact untested (x~ passes)
+``osrl-drift-projected-sim``  sim         linf     1% clean FPR    projected     osrl-drift-projected, exact model
+============================  ==========  =======  ==============  ============  =====================================
 
-``osrl-paper-l2sq`` and ``osrl-sim`` take ``osrl-paper`` apart (issue 27): the first changes only the
-detection distance (the paper's Sec. 3.2 names the squared L2; its Sec. 3.4 writes ``|x - x^| > beta``, which
-``osrl-paper`` reads per feature), the second only the model: ``sim``
-(:class:`~osrl_arena.dynamics.sim.SimDynamics`), the task's own MuJoCo model stepped from the observation,
-exact wherever the observation determines the state, so its clean false alarms and its roll-forward error
-are (nearly) zero. It bounds what any OSRL-style model can do, and is a real defence wherever a simulator of
-the system exists (a digital twin). Its card is ``dyn-<victim>-sim`` (``train-dynamics --kind sim``).
+``osrl-paper-l2sq`` and ``  osrl-sim`` take ``osrl-paper`` apart (issue 27): the first changes only the
+detection distance (the pa  per's Sec. 3.2 names the squared L2; its Sec. 3.4 writes ``|x - x^| > beta``, which
+``osrl-paper`` reads per f  eature), the second only the model: ``sim``
+(:class:`~osrl_arena.dynam  ics.sim.SimDynamics`), the task's own MuJoCo model stepped from the observation,
+exact wherever the observa  tion determines the state, so its clean false alarms and its roll-forward error
+are (nearly) zero. It boun  ds what any OSRL-style model can do, and is a real defence wherever a simulator of
+the system exists (a digit  al twin). Its card is ``dyn-<victim>-sim`` (``train-dynamics --kind sim``).
 
-``osrl-multistep`` and ``osrl-projected`` are beyond the paper; both attack the compounding error its
-Section 5 blames for OSRL's losses under high attack rates. The three ``drift`` presets
-(:class:`~osrl_arena.shields.drift.DriftShield`, defence ``"drift"``) keep per-row memory against an
-adaptive attacker that walks the memoryless shield's roll-forward away from the truth from inside its
-beta-ball; their CUSUM (on the 1-step score in units of the card's calibrated beta), anchor scales and
-thresholds come from the dynamics card (``calibration`` key :func:`~osrl_arena.shields.drift.drift_calibration_key`,
-written by ``scripts/calibrate_drift.py`` for a 1% clean false-alarm rate of the drift tests, with
-``osrl-drift``'s 1-step test; ``osrl-drift-paper`` and ``osrl-drift-projected`` reuse that calibration, so
-their clean rates are measured, not calibrated).
+``osrl-multistep`` and ``o  srl-projected`` are beyond the paper; both attack the compounding error its
+Section 5 blames for OSRL'  s losses under high attack rates. The three ``drift`` presets
+(:class:`~osrl_arena.shiel  ds.drift.DriftShield`, defence ``"drift"``) keep per-row memory against an
+adaptive attacker that wal  ks the memoryless shield's roll-forward away from the truth from inside its
+beta-ball; their CUSUM (on   the 1-step score in units of the card's calibrated beta), anchor scales and
+thresholds come from the d  ynamics card (``calibration`` key :func:`~osrl_arena.shields.drift.drift_calibration_key`,
+written by ``scripts/calib  rate_drift.py`` for a 1% clean false-alarm rate of the drift tests, with
+``osrl-drift``'s 1-step te  st; ``osrl-drift-paper`` and ``osrl-drift-projected`` reuse that calibration, so
+their clean rates are meas  ured, not calibrated).
 
-Version History:
+Version History:  
 
-* v1 (all): initial versions.
-* ``osrl-paper-v2``: the first observation is compared with the data's mean initial observation at
-  ``beta_first="init-spread"`` (per feature the larger of eps/2 and twice the spread of initial states). v1 used
-  beta = eps/2 there too, which with eps in the paper's units (``eps_unit="scale"``: a few hundredths of a
-  feature's std) fires on the initial-state noise of a clean episode and leaves the victim on a drifting
-  prediction. (Passing x~_0 unchecked instead, as Algorithm 2's "x_0 = initial state" might read, lets an
-  attack on step 0 poison every later prediction.)
+* v1 (all): initial versio  ns.
+* ``osrl-paper-v2``: the f  irst observation is compared with the data's mean initial observation at
+  ``beta_first="init-sprea  d"`` (per feature the larger of eps/2 and twice the spread of initial states). v1 used
+  beta = eps/2 there too,   which with eps in the paper's units (``eps_unit="scale"``: a few hundredths of a
+  feature's std) fires on   the initial-state noise of a clean episode and leaves the victim on a drifting
+  prediction. (Passing x~_  0 unchecked instead, as Algorithm 2's "x_0 = initial state" might read, lets an
+  attack on step 0 poison   every later prediction.)
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ from osrl_arena.dynamics.models import KINDS
 from osrl_arena.errors import ArtifactError, ConfigError
 from osrl_arena.shields import learned
 from osrl_arena.shields.drift import DriftShield, drift_calibration_key
-from osrl_arena.shields.osrl import FIRST_STEP, NORMS, REPLACE, OSRLShield
+from osrl_arena.shields.osrl import FIRST_STEP, NORMS, REPLACE, UNSURE, OSRLShield
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,7 @@ class ShieldPreset:
         replace: ``prediction`` or ``projected``.
         gate: the ensemble gate: None, ``"auto"`` or a number.
         beta_first: the first step's threshold rule: None (= beta) or ``"init-spread"`` (see :class:`OSRLShield`).
+        unsure: ``check`` or ``pass`` (rows the model flags as inexact are not tested; see :class:`OSRLShield`).
         k: the drift defence's re-anchoring period (steps).
     """
 
@@ -100,6 +103,7 @@ class ShieldPreset:
     gate: str | float | None = None
     beta_first: str | None = None
     k: int = 10
+    unsure: str = "check"
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[a-z0-9]+(-[a-z0-9]+)*", self.name) or re.search(r"-v\d+$", self.name):
@@ -112,7 +116,7 @@ class ShieldPreset:
             raise ConfigError("defence 'drift' has no ensemble gate: gate must be None")
         if isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1:
             raise ConfigError(f"k must be an integer >= 1, got {self.k!r}")
-        checks = {"model": KINDS, "norm": NORMS, "first_step": FIRST_STEP, "replace": REPLACE}
+        checks = {"model": KINDS, "norm": NORMS, "first_step": FIRST_STEP, "replace": REPLACE, "unsure": UNSURE}
         for field, allowed in checks.items():
             if getattr(self, field) not in allowed:
                 raise ConfigError(f"{field} must be one of {', '.join(allowed)}, got {getattr(self, field)!r}")
@@ -124,6 +128,8 @@ class ShieldPreset:
             raise ConfigError(f"target_fpr must be in (0, 1), got {self.target_fpr}")
         if self.beta_first not in (None, "init-spread"):
             raise ConfigError(f"beta_first must be None or 'init-spread', got {self.beta_first!r}")
+        if self.unsure != "check" and (self.model != "sim" or self.defence != "osrl"):
+            raise ConfigError(f"unsure {self.unsure!r} needs model 'sim' and defence 'osrl', got {self.model!r}, {self.defence!r}")
         if self.gate is not None and self.model != "ensemble":
             raise ConfigError(f"gate needs model 'ensemble', got model {self.model!r}")
 
@@ -158,6 +164,7 @@ PRESETS: dict[str, ShieldPreset] = {
         # Issue 27: the detection distance and the exact model, each apart.
         ShieldPreset("osrl-paper-l2sq", norm="l2sq", beta_first="init-spread"),
         ShieldPreset("osrl-sim", model="sim", beta_first="init-spread"),
+        ShieldPreset("osrl-sim-unsure", model="sim", beta_first="init-spread", unsure="pass"),
         ShieldPreset("osrl-drift-projected-sim", defence="drift", model="sim", beta="calibrated", replace="projected"),
     )
 }
@@ -218,7 +225,7 @@ def make_shield(preset_name: str, victim_name: str, *, directory: str | Path | N
         beta, beta_first = entry["beta"], entry.get("beta_first")
     shield = OSRLShield(
         model, beta, preset.norm, beta_first=beta_first, first_step=preset.first_step, replace=preset.replace, gate=preset.gate,
-        target_fpr=preset.target_fpr, task=card.get("task"), name=preset.id,
+        unsure=preset.unsure, target_fpr=preset.target_fpr, task=card.get("task"), name=preset.id,
     )
     return shield
 
