@@ -24,8 +24,8 @@ from osrl_arena.leaderboard.io import load_episodes
 from osrl_arena.leaderboard.paper_table import mean_ci
 
 BARE = "passthrough"
-ORDER = ("passthrough", "osrl-paper", "osrl-paper-l2sq", "osrl-sim", "osrl-sim-unsure", "osrl-drift-projected-sim")
-SIM = ("osrl-sim", "osrl-sim-unsure", "osrl-drift-projected-sim")
+ORDER = ("passthrough", "osrl-paper", "osrl-paper-l2sq", "osrl-sim", "osrl-sim-unsure", "osrl-sim-projected", "osrl-drift-projected-sim")
+SIM = ("osrl-sim", "osrl-sim-unsure", "osrl-sim-projected", "osrl-drift-projected-sim")
 CARD = "dyn-zhang2020-ddpg-hopper-sim.json"
 
 INTRO = """# OSRL's two halves, measured apart (issue 27)
@@ -41,6 +41,12 @@ what an OSRL shield does, and this page changes each alone, on the paper's own a
   model stepped from the state the observation gives (`osrl_arena/dynamics/sim.py`; card
   `policies/dyn-zhang2020-ddpg-hopper-sim.json`). It is exact wherever the observation determines the state,
   i.e. except where Hopper's observation clips a velocity at +-10 (reported on the card, not hidden).
+
+Beyond the issue's two presets, two variants of `osrl-sim` change one more thing each, to say what the clip
+does: `osrl-sim-unsure` does not test the rows whose prediction the model flags as inexact (x~ passes there),
+and `osrl-sim-projected` outputs, on firing, the prediction projected onto [x~ - eps, x~ + eps] (the box the
+truth is in), as `osrl-projected` does for the MLP; `osrl-drift-projected-sim` (where present) is
+`osrl-drift-projected` (anchored k-step roll-forward, CUSUM, projected output) with the sim model.
 
 FGSM is `fgsm-critic` (the paper's attack), each step attacked with probability 25% or 50% (Bernoulli);
 every shield plays the same seeds.

@@ -22,6 +22,7 @@ preset                        model       norm     beta            replace      
 ``osrl-sim``                  sim         linf     eps/2           prediction    osrl-paper-v2 with the exact model
 ``osrl-sim-unsure``           sim         linf     eps/2           prediction    osrl-sim, rows the model flags as
                                                                                  inexact untested (x~ passes)
+``osrl-sim-projected``        sim         linf     eps/2           projected     osrl-sim, x^ projected onto the eps-box
 ``osrl-drift-projected-sim``  sim         linf     1% clean FPR    projected     osrl-drift-projected, exact model
 ============================  ==========  =======  ==============  ============  =====================================
 
@@ -165,6 +166,7 @@ PRESETS: dict[str, ShieldPreset] = {
         ShieldPreset("osrl-paper-l2sq", norm="l2sq", beta_first="init-spread"),
         ShieldPreset("osrl-sim", model="sim", beta_first="init-spread"),
         ShieldPreset("osrl-sim-unsure", model="sim", beta_first="init-spread", unsure="pass"),
+        ShieldPreset("osrl-sim-projected", model="sim", beta_first="init-spread", replace="projected"),
         ShieldPreset("osrl-drift-projected-sim", defence="drift", model="sim", beta="calibrated", replace="projected"),
     )
 }
