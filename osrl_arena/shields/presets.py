@@ -261,7 +261,7 @@ def _drift_shield(preset: ShieldPreset, victim_name: str, stem: Path, model: Any
         missing = base_key if base is None else key
         raise ArtifactError(
             f"{stem}.json has no calibration {missing!r} (preset {preset.id}); run "
-            f"`python scripts/calibrate_drift.py --victim {victim_name}`"
+            f"`python scripts/calibrate_drift.py --victim {victim_name} --preset {preset.name}`"
             + (f" after `osrl-arena train-dynamics --victim {victim_name} --kind {preset.model}`" if base is None else "")
         )
     calibrated = preset.beta == "calibrated"
