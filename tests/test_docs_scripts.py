@@ -73,6 +73,14 @@ def test_drift_table_regenerates_the_committed_doc(tmp_path: Path):
     assert out.read_text() == (REPO / "docs" / "drift_shield.md").read_text()
 
 
+def test_halves_table_regenerates_the_committed_doc(tmp_path: Path, capsys):
+    out = tmp_path / "h.md"
+    assert _run("halves_table.py", ["--db", str(REPO / "docs" / "data" / "halves.csv.gz"), "--out", str(out)]) == 0
+    assert out.read_text() == (REPO / "docs" / "halves.md").read_text()
+    assert _run("halves_table.py", ["--db", str(tmp_path / "none.db")]) == 2
+    assert "halves_table: error" in capsys.readouterr().err
+
+
 def test_worst_case_table_regenerates_the_committed_doc(tmp_path: Path):
     out = tmp_path / "w.md"
     data = REPO / "docs" / "data"
