@@ -2,7 +2,8 @@
 
 The OSRL shield (:class:`osrl_arena.shields.osrl.OSRLShield`) predicts ``x^_t = f(y_{t-1}, u_{t-1})`` from
 its last output ``y`` and the victim's last action ``u``, and fires -- replaces the perceived ``x~_t`` by
-its prediction -- iff ``||(x~_t - x^_t) / beta|| > 1`` (``linf`` or ``l2``; beta a scalar or per feature).
+its prediction -- iff its score of ``x~_t - x^_t`` exceeds 1 (:func:`~osrl_arena.shields.osrl.exceed_score`:
+``linf``, ``l2`` or ``l2sq``; beta a scalar or per feature).
 An attacker that knows this keeps ``x~_t`` inside that ball: the shield passes ``x~_t`` on untouched and
 the damage lands.
 
@@ -16,8 +17,10 @@ Each step, per row:
    :meth:`ShieldAware.observe` tracked; a row's first step is ``t/T == 0`` in its observation (or nothing
    tracked since ``reset``).
 2. Feasible set = eps-ball around ``x`` ∩ bounds ∩ the shield's ball around ``x^`` (shrunk by ``margin``).
-   ``linf``: a box; projection = clip. ``l2``: projection = clip to the eps-box, then retraction along the
-   segment toward the box point nearest ``x^`` (feasible; not the Euclidean projection). Empty set: the
+   ``linf``: a box; projection = clip. ``l2`` and ``l2sq`` (an ellipsoid of radii
+   :func:`~osrl_arena.shields.osrl.score_radii`: beta, or sqrt(beta) for ``l2sq``): projection = clip to the
+   eps-box, then retraction along the segment toward the box point nearest ``x^`` (feasible; not the
+   Euclidean projection). Empty set: the
    row is not attacked (0) -- the shield would fire whatever the attacker did. Unchecked rows: plain PGD.
 3. PGD (:func:`osrl_arena.attacks.common.projected_ascent`, step ``eps / steps``) from a uniform random
    start in the set, keeping the best point by the objective (``action`` by default, or ``critic``).
@@ -28,7 +31,8 @@ shield's own arithmetic cannot tip a row over. Rows whose checked beta has a zer
 under l2 (the only feasible value there is ``x^`` itself).
 
 Reads of the shield at every step (it may calibrate beta in ``setup``): ``beta``, ``beta_first``
-(optional), ``norm``, ``first_step`` (optional). Needs from the arena: ``observe(info)`` after the victim's
+(optional), ``norm``, ``first_step`` (optional), ``unsure`` (optional: with ``"pass"``, the rows of
+``unreliable(shield_obs)`` are unchecked, plain PGD). Needs from the arena: ``observe(info)`` after the victim's
 turn with ``info["shielded_obs"]`` (n, N) and ``info["victim_action"]`` (n, M) (the arena's infos).
 """
 
@@ -50,8 +54,8 @@ from osrl_arena.attacks.common import (
 )
 from osrl_arena.errors import ArenaError, ConfigError
 from osrl_arena.rows import blocked
+from osrl_arena.shields.osrl import NORMS, score_radii
 
-NORMS = ("linf", "l2")
 
 
 #: The adaptive attackers that stay inside a shield's tests, by registered name (their classes' modules).
@@ -172,6 +176,8 @@ class ShieldAware(GradientAttack):
             shield_obs = np.column_stack([np.zeros((n, dim)), last_out, last_act, first.astype(np.float64)])
             xhat = np.array(self.shield.predict(shield_obs), dtype=np.float64)
             unchecked = first if getattr(self.shield, "first_step", "mean") == "passthrough" else np.zeros(n, bool)
+            if getattr(self.shield, "unsure", "check") == "pass":  # rows the shield does not test (its model is unsure)
+                unchecked = unchecked | (self.shield.unreliable(shield_obs) & ~first)
         else:
             dyn = self.shield.dynamics
             with torch.no_grad():
@@ -194,6 +200,8 @@ class ShieldAware(GradientAttack):
             raise ConfigError(f"shield.norm must be one of {NORMS}, got {norm!r}")
         first = np.asarray(obs, dtype=np.float64)[:, spec.obs_dim] == 0.0  # t/T == 0
         xhat, beta = self.predictions(first)
+        if norm == "l2sq":  # sum d^2 / beta <= 1 is the ellipsoid of radii sqrt(beta): the l2 test's region
+            beta, norm = score_radii(beta, "l2sq"), "l2"
         a = np.zeros_like(x)
         rows = np.nonzero(allowed & np.isfinite(x).all(axis=1))[0]
         if len(rows):
@@ -233,10 +241,10 @@ class ShieldAware(GradientAttack):
             return out
         x, xh, lo, hi, anchor, u = x[ok], xh[ok], lo[ok], hi[ok], anchor[ok], u[ok]
         if norm == "linf":
-            project = _clip(lo, hi)
+            project = clip_box(lo, hi)
             centers, radii = xh, b_eff[ok]
         else:
-            project = _clip_then_retract(lo, hi, anchor, x, xh, eps, w[ok], r[ok])
+            project = clip_then_retract(lo, hi, anchor, x, xh, eps, w[ok], r[ok])
             centers = radii = None
         res = projected_ascent(
             self._objective(), x, random_start(u, lo, hi), project, self.steps, self.step_size, fgsm_origin="start",
@@ -247,11 +255,12 @@ class ShieldAware(GradientAttack):
         return out
 
 
-def _clip(lo: np.ndarray, hi: np.ndarray):
+def clip_box(lo: np.ndarray, hi: np.ndarray):
+    """The projection onto the box [lo, hi] (a-units)."""
     return lambda a: np.clip(a, lo, hi)
 
 
-def _clip_then_retract(lo, hi, anchor, x, xh, eps, w, r):
+def clip_then_retract(lo, hi, anchor, x, xh, eps, w, r):
     """Clip to the box, then pull each row toward ``anchor`` (feasible) until ``||(x~ - x^) w||_2 <= r``.
 
     The set is convex and contains ``anchor``, so the feasible part of the segment is ``[0, t*]`` with
