@@ -67,7 +67,8 @@ def test_a_killed_train_dynamics_resumes_to_the_same_artifacts_bit_for_bit(tmp_p
     assert segments == [("mlp", "one_step"), ("ensemble", "one_step"), ("multistep", "one_step"),
                         ("multistep", "multistep")], segments
     ref = _artifacts(tmp_path / "ref")
-    assert len(ref) == 4
+    # Linear, the three neural kinds and the simulator (kind "sim": no fit, so no checkpoint of its own).
+    assert sorted(stem.rsplit("-", 1)[1] for stem in ref) == ["ensemble", "linear", "mlp", "multistep", "sim"], sorted(ref)
 
     cfg = _cfg(tmp_path, "killed")
     # A kill at a seeded random epoch inside each fit (never its last: something is left to do), each re-run
@@ -95,7 +96,7 @@ def test_a_killed_train_dynamics_resumes_to_the_same_artifacts_bit_for_bit(tmp_p
     # A run that is done does nothing again.
     lines.clear()
     train_dynamics(cfg, log=lines.append)
-    assert sum("done in an earlier run" in line for line in lines) == 4, lines
+    assert sum("done in an earlier run" in line for line in lines) == len(ref), lines
 
 
 def test_the_checkpoints_hold_no_pickles_and_another_config_is_refused(tmp_path):
