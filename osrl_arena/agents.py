@@ -13,6 +13,10 @@ An agent has four methods, and a fifth for the batched role view::
     agent.observe(info)    # optional: what happened after the victim's turn (true obs, attacked, ...)
     agent.reset_rows(rows, seeds)  # new episodes in some rows only, the others going on
 
+A shield with ``reads_attacked = True`` is an *oracle*, a diagnostic rather than a defence: before each of its
+acts every driver calls ``agent.observe_attacked(flags)`` with the arena's attacked flag of each batch row
+(whether the attacker changed this step's observation).
+
 Observation layouts (N = task observation size, M = task action size):
 
 ====================  ===============================================================  ==============
@@ -370,6 +374,16 @@ class Mixture(BaseAgent):
     def observe(self, info: dict[str, Any]) -> None:
         for m in self._observers:
             m.observe(info)
+
+    @property
+    def reads_attacked(self) -> bool:
+        """Whether a member is an oracle shield (told the arena's attacked flags before each act)."""
+        return any(getattr(m, "reads_attacked", False) for m in self.members)
+
+    def observe_attacked(self, attacked: np.ndarray) -> None:
+        for m in self.members:
+            if getattr(m, "reads_attacked", False):
+                m.observe_attacked(attacked)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         if len(self.chosen) != obs.shape[0]:

@@ -379,6 +379,12 @@ class ArenaEnv(AECEnv):
         """The task's current true observation x_t."""
         return self._x.copy()
 
+    @property
+    def attacked(self) -> bool:
+        """Whether the attacker changed this step's observation (after its turn; the victim's info repeats it).
+        An oracle shield (a diagnostic) is told this before it acts: :meth:`osrl_arena.env.play.Layout.tell_attacked`."""
+        return bool(self._attacked)
+
 
 def env(**kwargs: Any) -> ArenaEnv:
     """Make the arena; see :class:`ArenaEnv` for the arguments."""

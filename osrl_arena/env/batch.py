@@ -245,6 +245,7 @@ def play_batch(
     live_rows = np.arange(n)
     while len(live_rows):
         game.attacker_turn(live_rows, rows.act(attacker, game.att_obs)[live_rows])
+        rows.tell_attacked(shield, game.attacked)
         game.shield_turn(live_rows, rows.act(shield, game.shield_obs)[live_rows])
         reward, term, trunc, info = game.victim_turn(live_rows, rows.act(victim, game.victim_obs)[live_rows])
         totals[live_rows] += reward

@@ -114,6 +114,8 @@ class BatchRoleEnv(VecEnv):
         return np.stack([arena.observe(who or self.role) for arena in self.arenas])
 
     def _fixed_turn(self, who: str) -> None:
+        if who == "shield":
+            self._layout.tell_attacked(self.others[who], np.array([arena.attacked for arena in self.arenas]))
         for arena, a in zip(self.arenas, self._layout.act(self.others[who], self._observe(who))):
             arena.step(a)
 

@@ -49,6 +49,12 @@ class Layout:
             )
         return out[self.rows]
 
+    def tell_attacked(self, agent: Any, attacked: np.ndarray) -> None:
+        """Hand an oracle shield (``agent.reads_attacked``, a diagnostic) the arena's attacked flags of this step
+        (n,), as a batch, before its act; other agents are not told."""
+        if getattr(agent, "reads_attacked", False):
+            agent.observe_attacked(self.batch(np.asarray(attacked, dtype=bool)))
+
     def observe(self, observers: Sequence[Any], info: dict[str, np.ndarray]) -> None:
         """Hand the episodes' step info (each value (n, ...)) to the agents that observe."""
         if observers:
@@ -163,6 +169,8 @@ def play_episode(
         if arena.terminations[role] or arena.truncations[role]:
             break
         obs = arena.observe(role)
+        if role == "shield":
+            rows.tell_attacked(shield, np.array([arena.attacked]))
         action = rows.act(agents[role], obs[None])[0]
         arena.step(action)
         if role == "victim":

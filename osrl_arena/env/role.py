@@ -63,6 +63,8 @@ class RoleEnv(gym.Env):
                 return reward
             if who == self.role:
                 return reward
+            if who == "shield":
+                self.layout.tell_attacked(self.others[who], np.array([arena.attacked]))
             action = self.layout.act(self.others[who], arena.observe(who)[None])[0]
             arena.step(action)
             if who == "victim":

@@ -16,6 +16,8 @@ Conventions used throughout:
 * A *defender* is what the attacker faces: a victim with a shield, labelled ``"ddpg+osrl"``, or just
   ``"ddpg"`` when the shield is ``passthrough`` (the OSRL paper's Figure 5 compares DDPG, SA-DDPG and
   DDPG+OSRL this way).
+* A *diagnostic* is a shield that reads the arena's attacked flag (an oracle, :func:`is_diagnostic`): it
+  bounds what a defence can do and is not one, so the tables show it apart and never rank it.
 * Payoff matrices are indexed attackers x shields (or defenders) and hold the *shield's* payoff, the mean
   normalised return; the attacker wants it low.
 """
@@ -23,6 +25,7 @@ Conventions used throughout:
 from __future__ import annotations
 
 import inspect
+import re
 from typing import Literal
 
 import numpy as np
@@ -65,6 +68,16 @@ def defender_labels(df: pd.DataFrame) -> pd.Series:
     """Series of defender labels: ``victim`` under ``passthrough``, else ``victim+shield``."""
     plain = df["shield"] == NO_SHIELD
     return df["victim"].astype(str).where(plain, df["victim"].astype(str) + "+" + df["shield"].astype(str))
+
+
+_DIAGNOSTIC = re.compile(r"(?<![a-z0-9])oracle(?![a-z0-9])")
+
+
+def is_diagnostic(label: str) -> bool:
+    """Whether a shield or defender label names a diagnostic: a shield preset with the word ``oracle`` in its
+    name (``osrl-oracle-v1``, ``ddpg+osrl-oracle-sim-v1``, or a mixture with such a member), which reads the
+    arena's attacked flag (the presets keep that word for those presets alone)."""
+    return bool(_DIAGNOSTIC.search(str(label)))
 
 
 def _require_columns(df: pd.DataFrame, columns: tuple[str, ...], what: str) -> None:

@@ -12,7 +12,7 @@ import difflib
 import re
 import textwrap
 from collections.abc import Callable, Collection
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -51,6 +51,9 @@ class Section:
     damage: pd.DataFrame  # metrics.attacker_damage
     notes: tuple[str, ...]
     eps_unit: str = "raw"  # the unit of eps (osrl_arena.env.threat.resolve_eps)
+    #: (n_attackers, n_diagnostics) means of the diagnostic columns (metrics.is_diagnostic), kept out of
+    #: ``matrix`` and so out of every ranking, the game and the frontier.
+    diagnostics: pd.DataFrame = field(default_factory=pd.DataFrame)
 
 
 @dataclass(frozen=True)
@@ -147,7 +150,7 @@ def build_leaderboard(
     ladder_by = by
     if by == "auto":
         ladder_by = "shield" if df.groupby("task")["victim"].nunique().max() == 1 else "defender"
-    ladder = M.openskill_ratings(df, rng=gen, by=ladder_by)
+    ladder = M.openskill_ratings(df[~df["shield"].map(M.is_diagnostic).astype(bool)], rng=gen, by=ladder_by)
     return Leaderboard(tuple(sections), ladder, conf, reps, method, tuple(notes))
 
 
@@ -155,6 +158,8 @@ def _section(df, task, eps, by, attacked, gen, reps, conf, method) -> Section:
     value = "norm_return"
     cells = M.cell_rows(df, task, eps, by=by)
     A = M.matrix(df, task, eps, value=value, by=by)
+    diag = [c for c in A.columns if M.is_diagnostic(c)]
+    D, A = A[diag], A.drop(columns=diag)
     stats_rows = []
     for (r, c), grp in cells.groupby(["row", "col"], sort=False):
         est = M.interval_estimates(grp[value].to_numpy(), gen, reps=reps, conf=conf, method=method)
@@ -181,7 +186,11 @@ def _section(df, task, eps, by, attacked, gen, reps, conf, method) -> Section:
         notes.append("Some cells hold RAW returns (no clean episodes to normalise by); compare them with care.")
     if game is not None and game.dropped:
         notes.append(f"Game leaves out attackers that did not meet every column: {', '.join(game.dropped)}.")
-    return Section(task, eps, by, value, A, iv, M.worst_case(A), game, M.attacker_damage(A), tuple(notes))
+    if diag:
+        notes.append(f"Diagnostics, not defences (they read the arena's attacked flag): {', '.join(diag)}; shown in "
+                     "their own table, never ranked, not in the game.")
+    return Section(task, eps, by, value, A, iv, M.worst_case(A), game, M.attacker_damage(A), tuple(notes),
+                   diagnostics=D)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -264,6 +273,16 @@ def section_tables(
             ),
         ),
     ]
+    if not s.diagnostics.empty:
+        tables.append(
+            Table(
+                f"Diagnostics, not defences: mean normalised return, attacker x {col_name} (an oracle reads the "
+                "arena's attacked flag; it bounds what a shield can do and is never ranked)",
+                (f"attacker \\ {col_name}", *(name(str(c)) for c in s.diagnostics.columns)),
+                tuple((name(str(a)), *(_num(v) for v in row))
+                      for a, row in zip(s.diagnostics.index, s.diagnostics.to_numpy())),
+            )
+        )
     mix = s.game.shield_mix if s.game is not None else pd.Series(dtype=float)
     front = M.frontier(s.matrix) if M.NO_ATTACKER in s.matrix.index else None
     clean = front["clean"] if front is not None else pd.Series(dtype=float)

@@ -33,6 +33,10 @@ Beyond the paper:
   units, see :meth:`EnsembleDynamics.disagreement`) the model is unsure: blend
   w x^ + (1 - w) x~ with w = gate / disagreement. ``gate="auto"`` uses the model's ``disagreement_ref``
   (99th percentile of its disagreement on validation data).
+* ``detection="oracle"`` (a diagnostic, not a defence): fire exactly on the steps the attacker changed, as
+  the arena's ``attacked`` flag says (the driver hands it over before each act: :meth:`observe_attacked`).
+  Detection is then perfect, so the shield's return measures its prediction alone; with the ``sim`` model
+  prediction is exact too, and the shield is the most any OSRL-style shield can do.
 * ``beta="calibrated"``: beta = s * residual_std and beta_first = s * init_obs_std (per feature), with s
   found by bisection so that the closed-loop firing rate on clean episodes is ``target_fpr``
   (:func:`osrl_arena.shields.loop.calibrate_beta`).
@@ -55,6 +59,7 @@ NORMS = ("linf", "l2", "l2sq")
 FIRST_STEP = ("mean", "passthrough")
 REPLACE = ("prediction", "projected")
 UNSURE = ("check", "pass")
+DETECTION = ("rule", "oracle")
 
 
 def score_radii(beta: np.ndarray | float, norm: str, level: float | np.ndarray = 1.0) -> np.ndarray:
@@ -151,6 +156,8 @@ class OSRLShield(BaseAgent):
             flags as unreliable (``dynamics.inexact(input)``: the ``sim`` model where the observation clips a
             velocity or loses an angle's turn) are not tested, x~ passes. Beyond the paper; it opens those
             rows to any attack, and closes the cascade of false alarms an inexact prediction starts.
+        detection: ``"rule"`` (default: fire where the score exceeds 1) or ``"oracle"`` (fire exactly on the
+            attacked steps; a diagnostic that reads the arena's attacked flag, see :attr:`reads_attacked`).
         target_fpr: the clean closed-loop firing rate a calibrated beta aims at.
         calibration_victim, calibration_episodes, calibration_seed: the clean episodes of calibration.
         task: the task the model was trained on; ``setup`` refuses another.
@@ -163,6 +170,7 @@ class OSRLShield(BaseAgent):
 
     * v1: initial version.
     * (no version bump) norm ``l2sq`` added; ``linf`` and ``l2`` unchanged.
+    * (no version bump) ``detection="oracle"`` added; ``"rule"`` unchanged.
     """
 
     role = "shield"
@@ -178,6 +186,7 @@ class OSRLShield(BaseAgent):
         replace: str = "prediction",
         gate: float | str | None = None,
         unsure: str = "check",
+        detection: str = "rule",
         target_fpr: float = 0.01,
         calibration_victim: Any = None,
         calibration_episodes: int = 20,
@@ -219,6 +228,12 @@ class OSRLShield(BaseAgent):
             raise ConfigError(f"unsure='pass' needs a model that flags its inexact rows (kind 'sim'), got kind {dynamics.kind!r}")
         self.norm, self.first_step, self.replace, self.gate = norm, first_step, replace, gate
         self.unsure = unsure
+        if detection not in DETECTION:
+            raise ConfigError(f"detection must be one of {', '.join(DETECTION)}, got {detection!r}")
+        if detection == "oracle" and beta == "calibrated":
+            raise ConfigError("detection='oracle' fires on the attacked steps, so there is no beta to calibrate: pass beta='eps/2'")
+        self.detection = detection
+        self._attacked: np.ndarray | None = None
         self.target_fpr = float(target_fpr)
         self.calibration_victim = calibration_victim
         self.calibration_episodes, self.calibration_seed = int(calibration_episodes), int(calibration_seed)
@@ -265,6 +280,27 @@ class OSRLShield(BaseAgent):
                 self.beta_first = self.beta if first is None else self._threshold("beta_first", first, spec)
         # Last: calibration runs its own episodes, which set this shield up with their own spec.
         super().setup(spec)
+
+    @property
+    def reads_attacked(self) -> bool:
+        """Whether this shield is an oracle that must be told the arena's attacked flags before each act (every
+        driver does: :func:`osrl_arena.env.play.tell_attacked`)."""
+        return self.detection == "oracle"
+
+    def observe_attacked(self, attacked: np.ndarray) -> None:
+        """The oracle's input: per batch row, whether the attacker changed this step's observation (the arena's
+        ``attacked`` flag), before the shield's act on that step."""
+        self._attacked = np.asarray(attacked, dtype=bool).reshape(-1)
+
+    def _oracle_fire(self, n: int) -> np.ndarray:
+        flags, self._attacked = self._attacked, None  # one act per observe_attacked: a stale flag is never reused
+        if flags is None or flags.shape != (n,):
+            raise RuntimeError(
+                f"shield {self.name!r} (detection 'oracle') needs the arena's attacked flags before each act: got "
+                f"{'none' if flags is None else f'shape {flags.shape}'} for {n} rows; play it with the arena's "
+                "drivers (play_episode, play_batch, the role views), which call observe_attacked"
+            )
+        return flags
 
     @staticmethod
     def _threshold(name: str, value: Any, spec: ArenaSpec) -> np.ndarray | float:
@@ -335,20 +371,27 @@ class OSRLShield(BaseAgent):
         pred = self.predict(obs)
         first = spec.first_step(obs)
         score = exceed_score(x_tilde - pred, self._beta(first), self.norm)
+        if self.detection == "oracle":
+            self.detected, self.score = self._oracle_fire(len(obs)), score
+            return self._clip(np.where(self.detected[:, None], self._replacement(pred, x_tilde), x_tilde))
         fire = score > 1.0
         if self.first_step == "passthrough":
             fire &= ~first
         if self.unsure == "pass":
             fire &= ~(self.unreliable(obs) & ~first)
-        out = pred
-        if self.replace == "projected":
-            eps = np.asarray(spec.eps, dtype=np.float64)
-            out = np.clip(pred, x_tilde - eps, x_tilde + eps)
+        out = self._replacement(pred, x_tilde)
         if self.gate is not None and fire.any():
             out = self._blend(obs, out, x_tilde)
         result = self._clip(np.where(fire[:, None], out, x_tilde))
         self.detected, self.score = fire, score
         return result
+
+    def _replacement(self, pred: np.ndarray, x_tilde: np.ndarray) -> np.ndarray:
+        """What a firing row outputs: x^, or with ``replace="projected"`` x^ projected onto the eps-box around x~."""
+        if self.replace != "projected":
+            return pred
+        eps = np.asarray(self._spec().eps, dtype=np.float64)
+        return np.clip(pred, x_tilde - eps, x_tilde + eps)
 
     def _blend(self, obs: np.ndarray, out: np.ndarray, x_tilde: np.ndarray) -> np.ndarray:
         spec = self._spec()

@@ -24,7 +24,17 @@ preset                        model       norm     beta            replace      
                                                                                  inexact untested (x~ passes)
 ``osrl-sim-projected``        sim         linf     eps/2           projected     osrl-sim, x^ projected onto the eps-box
 ``osrl-drift-projected-sim``  sim         linf     1% clean FPR    projected     osrl-drift-projected, exact model
+``osrl-oracle``               mlp         -        oracle          prediction    diagnostic: osrl-paper-v2 firing
+                                                                                 exactly on the attacked steps
+``osrl-oracle-sim``           sim         -        oracle          prediction    diagnostic: both oracles (exact
+                                                                                 detection, exact model)
 ============================  ==========  =======  ==============  ============  =====================================
+
+The ``oracle`` presets (every preset with the word ``oracle`` in its name, and only those) are diagnostics,
+not defences: they read the arena's attacked flag (:attr:`OSRLShield.reads_attacked`), which no deployed
+shield has. ``osrl-oracle`` measures the learned model's prediction without any detection error (issue 27's
+"prediction half"); ``osrl-oracle-sim`` is the most any OSRL-style shield can do. The leaderboard shows them
+apart and never ranks them (:func:`osrl_arena.leaderboard.metrics.is_diagnostic`).
 
 ``osrl-paper-l2sq`` and ``  osrl-sim`` take ``osrl-paper`` apart (issue 27): the first changes only the
 detection distance (the pa  per's Sec. 3.2 names the squared L2; its Sec. 3.4 writes ``|x - x^| > beta``, which
@@ -69,7 +79,7 @@ from osrl_arena.dynamics.models import KINDS
 from osrl_arena.errors import ArtifactError, ConfigError
 from osrl_arena.shields import learned
 from osrl_arena.shields.drift import DriftShield, drift_calibration_key
-from osrl_arena.shields.osrl import FIRST_STEP, NORMS, REPLACE, UNSURE, OSRLShield
+from osrl_arena.shields.osrl import DETECTION, FIRST_STEP, NORMS, REPLACE, UNSURE, OSRLShield
 
 
 @dataclass(frozen=True)
@@ -89,6 +99,8 @@ class ShieldPreset:
         gate: the ensemble gate: None, ``"auto"`` or a number.
         beta_first: the first step's threshold rule: None (= beta) or ``"init-spread"`` (see :class:`OSRLShield`).
         unsure: ``check`` or ``pass`` (rows the model flags as inexact are not tested; see :class:`OSRLShield`).
+        detection: ``rule`` (the score against beta) or ``oracle`` (fire exactly on the attacked steps: a
+            diagnostic; the preset's name must then hold the word ``oracle``, and only then).
         k: the drift defence's re-anchoring period (steps).
     """
 
@@ -105,6 +117,7 @@ class ShieldPreset:
     beta_first: str | None = None
     k: int = 10
     unsure: str = "check"
+    detection: str = "rule"
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[a-z0-9]+(-[a-z0-9]+)*", self.name) or re.search(r"-v\d+$", self.name):
@@ -117,7 +130,8 @@ class ShieldPreset:
             raise ConfigError("defence 'drift' has no ensemble gate: gate must be None")
         if isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1:
             raise ConfigError(f"k must be an integer >= 1, got {self.k!r}")
-        checks = {"model": KINDS, "norm": NORMS, "first_step": FIRST_STEP, "replace": REPLACE, "unsure": UNSURE}
+        checks = {"model": KINDS, "norm": NORMS, "first_step": FIRST_STEP, "replace": REPLACE, "unsure": UNSURE,
+                  "detection": DETECTION}
         for field, allowed in checks.items():
             if getattr(self, field) not in allowed:
                 raise ConfigError(f"{field} must be one of {', '.join(allowed)}, got {getattr(self, field)!r}")
@@ -133,6 +147,18 @@ class ShieldPreset:
             raise ConfigError(f"unsure {self.unsure!r} needs model 'sim' and defence 'osrl', got {self.model!r}, {self.defence!r}")
         if self.gate is not None and self.model != "ensemble":
             raise ConfigError(f"gate needs model 'ensemble', got model {self.model!r}")
+        if (self.detection == "oracle") != ("oracle" in self.name.split("-")):
+            raise ConfigError(
+                f"preset {self.name!r}: detection 'oracle' (a diagnostic) and the word 'oracle' in the name go "
+                f"together, so tables can tell diagnostics from defences; got detection {self.detection!r}"
+            )
+        if self.detection == "oracle" and (self.defence != "osrl" or self.beta == "calibrated"):
+            raise ConfigError(f"detection 'oracle' needs defence 'osrl' and no calibrated beta, got {self.defence!r}, beta {self.beta!r}")
+
+    @property
+    def diagnostic(self) -> bool:
+        """An oracle preset: reads the arena's attacked flag, so it bounds defences and is not one."""
+        return self.detection == "oracle"
 
     @property
     def id(self) -> str:
@@ -168,6 +194,9 @@ PRESETS: dict[str, ShieldPreset] = {
         ShieldPreset("osrl-sim-unsure", model="sim", beta_first="init-spread", unsure="pass"),
         ShieldPreset("osrl-sim-projected", model="sim", beta_first="init-spread", replace="projected"),
         ShieldPreset("osrl-drift-projected-sim", defence="drift", model="sim", beta="calibrated", replace="projected"),
+        # Issue 27's oracles (diagnostics): detection exact, and detection and prediction both exact.
+        ShieldPreset("osrl-oracle", beta_first="init-spread", detection="oracle"),
+        ShieldPreset("osrl-oracle-sim", model="sim", beta_first="init-spread", detection="oracle"),
     )
 }
 
@@ -227,7 +256,8 @@ def make_shield(preset_name: str, victim_name: str, *, directory: str | Path | N
         beta, beta_first = entry["beta"], entry.get("beta_first")
     shield = OSRLShield(
         model, beta, preset.norm, beta_first=beta_first, first_step=preset.first_step, replace=preset.replace, gate=preset.gate,
-        unsure=preset.unsure, target_fpr=preset.target_fpr, task=card.get("task"), name=preset.id,
+        unsure=preset.unsure, detection=preset.detection, target_fpr=preset.target_fpr, task=card.get("task"),
+        name=preset.id,
     )
     return shield
 
