@@ -376,6 +376,11 @@ class Mixture(BaseAgent):
             m.observe(info)
 
     @property
+    def reads_attack_rate(self) -> bool:
+        """Whether a member reads ``spec.attack_rate`` (a timed attack without its own target rate)."""
+        return any(getattr(m, "reads_attack_rate", False) for m in self.members)
+
+    @property
     def reads_attacked(self) -> bool:
         """Whether a member is an oracle shield (told the arena's attacked flags before each act)."""
         return any(getattr(m, "reads_attacked", False) for m in self.members)

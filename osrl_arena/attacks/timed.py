@@ -105,6 +105,12 @@ class TimedAttack(BaseAgent):
 
     # ---------------------------------------------------------------------------------- interface
 
+    @property
+    def reads_attack_rate(self) -> bool:
+        """Whether its target rate is the arena's ``spec.attack_rate`` (no ``target_rate`` given): then it must
+        not play arenas of several rates in one batch (:func:`osrl_arena.env.batch.play_batch` refuses)."""
+        return self.target_rate is None
+
     def setup(self, spec: ArenaSpec) -> None:
         super().setup(spec)
         self.inner.setup(spec)

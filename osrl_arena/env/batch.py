@@ -66,15 +66,25 @@ class Lockstep:
         self.t = np.zeros(n, dtype=np.int64)
         self.attacked = np.zeros(n, dtype=bool)
         # The schedules: each row's step-0 decision was drawn at reset; the rest of its uniforms are drawn
-        # now, in the order the AEC env draws them (one per step), from the row's own generator.
-        sched = first.schedule
-        self.mode, self.rate = sched.mode, sched.rate
-        self.p_on, self.p_off, self.budget_total = sched.p_on, sched.p_off, sched.budget_total
+        # now, in the order the AEC env draws them (one per step), from the row's own generator. Rows may
+        # differ in their attack rate (a tournament plays the cells of several rates as one batch), not in
+        # the schedule's kind.
+        scheds = [e.schedule for e in self.envs]
+        modes = sorted({s.mode for s in scheds})
+        if len(modes) != 1:
+            raise ValueError(f"Lockstep plays arenas of one schedule kind, got {', '.join(modes)}")
+        self.mode = modes[0]
+        self.rate = np.array([s.rate for s in scheds], dtype=np.float64)
+        self.p_on = np.array([s.p_on for s in scheds], dtype=np.float64)
+        self.p_off = np.array([s.p_off for s in scheds], dtype=np.float64)
+        self.budget_total = np.array([s.budget_total for s in scheds], dtype=np.int64)
         self.allowed = np.array([e._allowed for e in self.envs], dtype=bool)
         self.on = np.array([e.schedule.on for e in self.envs], dtype=bool)
         self.used = np.zeros(n, dtype=np.int64)
-        draws = self.mode == "burst" or (self.mode == "bernoulli" and 0.0 < self.rate < 1.0)
-        self.u = np.array([e.schedule.rng.random(self.T) for e in self.envs]) if draws else None
+        draws = (self.mode == "burst") | ((self.mode == "bernoulli") & (0.0 < self.rate) & (self.rate < 1.0))
+        self.u = np.zeros((n, self.T))
+        for i in np.flatnonzero(draws):
+            self.u[i] = scheds[i].rng.random(self.T)
         self._fill_attacker_obs(np.arange(n))
 
     # -- what the agents see ------------------------------------------------------------------------------
@@ -84,27 +94,23 @@ class Lockstep:
         a[rows, :N] = self.x[rows]
         a[rows, N] = self.t[rows] / self.T
         if self.mode == "budget":
-            a[rows, N + 1] = (self.budget_total - self.used[rows]) / max(1, self.T)
+            a[rows, N + 1] = (self.budget_total[rows] - self.used[rows]) / max(1, self.T)
         else:
-            a[rows, N + 1] = self.rate
+            a[rows, N + 1] = self.rate[rows]
         a[rows, N + 2] = np.where(self.allowed[rows], 1.0, 0.0)
 
     def _next_allowed(self, rows: np.ndarray) -> None:
         """The schedule's decision for the step each of ``rows`` is now at (``Schedule.allowed``)."""
         if self.mode == "bernoulli":
-            if self.rate >= 1.0:
-                self.allowed[rows] = True
-            elif self.rate <= 0.0:
-                self.allowed[rows] = False
-            else:
-                self.allowed[rows] = self.u[rows, self.t[rows] - 1] < self.rate
+            rate = self.rate[rows]
+            self.allowed[rows] = (rate >= 1.0) | ((rate > 0.0) & (self.u[rows, self.t[rows] - 1] < rate))
         elif self.mode == "burst":
             on = self.on[rows]
             u = self.u[rows, self.t[rows] - 1]
-            self.allowed[rows] = on & (self.rate > 0.0)
-            self.on[rows] = np.where(on, u >= self.p_off, u < self.p_on)
+            self.allowed[rows] = on & (self.rate[rows] > 0.0)
+            self.on[rows] = np.where(on, u >= self.p_off[rows], u < self.p_on[rows])
         else:
-            self.allowed[rows] = self.used[rows] < self.budget_total
+            self.allowed[rows] = self.used[rows] < self.budget_total[rows]
 
     # -- the three turns ----------------------------------------------------------------------------------
     @staticmethod
@@ -202,8 +208,13 @@ def play_batch(
     Args:
         attacker, shield, victim: agents acting on batches (see :mod:`osrl_arena.agents`).
         seeds: episode seeds (as for :func:`osrl_arena.env.play_episode`).
-        arenas: ``len(seeds)`` arenas to reuse (all with the same spec); otherwise made from ``env_kwargs``.
-            They are reset for their episodes, and their tasks stepped; the arenas themselves are not stepped.
+        arenas: ``len(seeds)`` arenas to reuse; otherwise made from ``env_kwargs``. They are reset for their
+            episodes, and their tasks stepped; the arenas themselves are not stepped. They share one spec, except
+            that their schedules may differ in attack rate (:func:`same_game`); the agents are set up with the
+            first arena's spec, so an agent that reads ``spec.attack_rate`` (a timed attack,
+            ``reads_attack_rate``) must not play arenas of several rates at once (ValueError).
+            A seed may repeat (the same episode in arenas of several rates): the k-th arena of a seed's residue
+            plays in batch block k (:func:`osrl_arena.rows.layout`), so each plays as it would alone.
         record_trajectory: keep each episode's trajectory, as :func:`osrl_arena.env.play_episode` does.
         seed_overrides: per episode, seeds to use instead of those derived from its seed
             (:func:`osrl_arena.env.play.episode_seeds`); the episode's seed still sets its batch row.
@@ -217,6 +228,14 @@ def play_batch(
     if seed_overrides is not None and len(seed_overrides) != n:
         raise ValueError(f"play_batch needs one seed_overrides entry per seed: got {len(seed_overrides)} for {n} seeds")
     spec = envs[0].spec
+    rates = {float(e.schedule.rate) for e in envs}
+    for env in envs[1:]:
+        if env.spec is not spec and not same_game(env.spec, spec):
+            raise ValueError(f"play_batch's arenas must share one spec up to the attack rate: {env.spec.task} eps "
+                             f"{env.spec.eps} vs {spec.task} eps {spec.eps}")
+    if len(rates) > 1 and getattr(attacker, "reads_attack_rate", False):
+        raise ValueError(f"attacker {getattr(attacker, 'name', '')!r} reads spec.attack_rate: play arenas of one rate "
+                         f"at a time, got rates {sorted(rates)}")
     per_seed = [episode_seeds(s, None if seed_overrides is None else seed_overrides[i]) for i, s in enumerate(seeds)]
     rows = Layout(seeds)
     agents = {"attacker": attacker, "shield": shield, "victim": victim}
@@ -286,6 +305,23 @@ def play_batch(
         )
         for i in range(n)
     ]
+
+
+def same_game(a: Any, b: Any) -> bool:
+    """Whether two arena specs differ at most in ``attack_rate`` (the one field no agent but a timed attack
+    reads), so their arenas can share agents in one batch."""
+    import dataclasses
+
+    for f in dataclasses.fields(a):
+        if f.name == "attack_rate":
+            continue
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            if x is None or y is None or not np.array_equal(x, y):
+                return False
+        elif x != y:
+            return False
+    return True
 
 
 def _item(v: Any) -> Any:

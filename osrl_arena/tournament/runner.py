@@ -1,8 +1,12 @@
 """Running a tournament: cells to workers (local processes or Ray), rows to the store, resumable.
 
-A cell is the unit of work: one worker plays all of its missing episodes in lockstep with
-:func:`osrl_arena.env.batch.play_batch` and returns their rows; the parent writes them in one
-transaction. The rows depend only on the config and seeds, never on the backend or the worker.
+A cell is the unit of the store: the parent writes each cell's rows in one transaction. The unit of work is a
+*group*: the cells that differ only in their attack rate (same task, victim, attacker, shield, eps, schedule),
+whose missing episodes one worker plays as one lockstep batch with :func:`osrl_arena.env.batch.play_batch`
+(the agents' per-step Python paid once for all of them), each cell's episodes in batch blocks of their own
+rows, so every row is what the cell played alone would give (:func:`osrl_arena.rows.layout`). An attacker
+that reads ``spec.attack_rate`` (a timed attack without its own target rate) plays its group cell by cell.
+The rows depend only on the config and seeds, never on the backend, the worker or the grouping.
 """
 
 from __future__ import annotations
@@ -72,8 +76,8 @@ def build_agents(cell: Cell, spec: Any) -> tuple[Any, Any, Any, dict[str, str]]:
     return attacker, shield, victim, cell_identity(cell.victim, cell.attacker, cell.shield)
 
 
-#: Episodes of a cell played in one lockstep batch: memory stays bounded however many a cell has.
-MAX_BATCH = 64
+#: Episodes of a group played in one lockstep batch: memory stays bounded however many it has.
+MAX_BATCH = 256
 
 #: This process's Gymnasium envs per task, kept from cell to cell (each episode resets its env).
 _TASK_ENVS: dict[str, list[Any]] = {}
@@ -89,12 +93,7 @@ def _task_envs(task: str, n: int) -> list[Any]:
     return pool[:n]
 
 
-def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]) -> tuple[list[dict[str, Any]], float]:
-    """Play the given episodes (indices, seeds) of ``cell``; return their rows and the wall time."""
-    import torch
-
-    torch.set_num_threads(int(os.environ.get("OSRL_ARENA_TORCH_THREADS", "1")))
-    start = time.perf_counter()
+def _arena_kwargs(cell: Cell) -> dict[str, Any]:
     kwargs: dict[str, Any] = dict(
         task=cell.task, eps=cell.eps, attack_rate=cell.attack_rate, schedule=cell.schedule, burst_length=cell.burst_length,
         eps_unit=cell.eps_unit,
@@ -103,41 +102,86 @@ def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]
         kwargs["obs_scale"] = _victim(cell.victim).card["obs_scale"]
     if cell.max_episode_steps:
         kwargs["max_episode_steps"] = cell.max_episode_steps
-    tasks = _task_envs(cell.task, min(len(seeds), MAX_BATCH))
-    arenas = [ArenaEnv(**kwargs, task_env=t) for t in tasks]
-    spec = arenas[0].spec
-    for env in arenas[1:]:
-        env.spec = spec  # one spec object, so agents are set up once
-    attacker, shield, victim, ids = build_agents(cell, spec)
+    return kwargs
+
+
+def group_key(cell: Cell) -> tuple:
+    """What the cells of one group share: everything but the attack rate."""
+    return (cell.task, cell.victim, cell.attacker, cell.shield, cell.eps, cell.schedule, cell.max_episode_steps,
+            cell.burst_length, cell.eps_unit)
+
+
+def play_cells(
+    tournament: str, parts: list[tuple[Cell, list[int], list[int]]]
+) -> list[tuple[list[dict[str, Any]], float]]:
+    """Play the given episodes (indices, seeds) of each cell of a group (cells equal up to the attack rate,
+    :func:`group_key`) as one lockstep batch; return each cell's rows and wall time (the group's wall time
+    split between its cells by their task steps)."""
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("OSRL_ARENA_TORCH_THREADS", "1")))
+    start = time.perf_counter()
+    first = parts[0][0]
+    if any(group_key(c) != group_key(first) for c, _, _ in parts):
+        raise ValueError(f"play_cells plays cells that differ only in attack rate, got {[c.key for c, _, _ in parts]}")
+    specs: dict[float, Any] = {}
+    owner, seeds_all, arenas = [], [], []
+    tasks = _task_envs(first.task, min(sum(len(s) for _, _, s in parts), MAX_BATCH))
+    for k, (cell, _, seeds) in enumerate(parts):
+        for seed in seeds:
+            env = ArenaEnv(**_arena_kwargs(cell), task_env=tasks[len(arenas) % MAX_BATCH])
+            env.spec = specs.setdefault(cell.attack_rate, env.spec)  # one spec object per rate
+            owner.append(k), seeds_all.append(seed), arenas.append(env)
+    attacker, shield, victim, ids = build_agents(first, arenas[0].spec)
+    if len(specs) > 1 and getattr(attacker, "reads_attack_rate", False):
+        return [play_cells(tournament, [part])[0] for part in parts]
     records = []
-    for lo in range(0, len(seeds), MAX_BATCH):
-        chunk = seeds[lo : lo + MAX_BATCH]
-        records += play_batch(attacker, shield, victim, chunk, arenas=arenas[: len(chunk)])
-    base = {"tournament": tournament, **cell.as_dict(), **ids, "versions": package_versions()}
-    rows = [
-        {
-            **base,
-            "episode": ep,
-            "seed": rec.seed,
-            "return": rec.return_,
-            "length": rec.length,
-            "attacked_steps": rec.attacked_steps,
-            "detections": rec.detections,
-            "detected_attacked": rec.detected_attacked,
-            "terminated": int(rec.terminated),
-        }
-        for ep, rec in zip(episodes, records)
-    ]
-    return rows, time.perf_counter() - start
+    for lo in range(0, len(seeds_all), MAX_BATCH):
+        records += play_batch(attacker, shield, victim, seeds_all[lo : lo + MAX_BATCH], arenas=arenas[lo : lo + MAX_BATCH])
+    wall = time.perf_counter() - start
+    out = []
+    steps = max(1, sum(r.length for r in records))
+    for k, (cell, episodes, _) in enumerate(parts):
+        mine = [r for r, o in zip(records, owner) if o == k]
+        base = {"tournament": tournament, **cell.as_dict(), **ids, "versions": package_versions()}
+        rows = [
+            {
+                **base,
+                "episode": ep,
+                "seed": rec.seed,
+                "return": rec.return_,
+                "length": rec.length,
+                "attacked_steps": rec.attacked_steps,
+                "detections": rec.detections,
+                "detected_attacked": rec.detected_attacked,
+                "terminated": int(rec.terminated),
+            }
+            for ep, rec in zip(episodes, mine)
+        ]
+        out.append((rows, wall * sum(r.length for r in mine) / steps))
+    return out
+
+
+def play_cell(tournament: str, cell: Cell, episodes: list[int], seeds: list[int]) -> tuple[list[dict[str, Any]], float]:
+    """Play the given episodes (indices, seeds) of ``cell``; return their rows and the wall time."""
+    return play_cells(tournament, [(cell, episodes, seeds)])[0]
 
 
 Job = tuple[str, Cell, list[int], list[int]]
 
 
-def _play_job(job: Job) -> tuple[str, list[dict[str, Any]], float]:
-    tournament, cell, episodes, seeds = job
-    rows, wall = play_cell(tournament, cell, episodes, seeds)
-    return cell.key, rows, wall
+def _play_job(group: list[Job]) -> list[tuple[str, list[dict[str, Any]], float]]:
+    """Play a group of jobs (one tournament, cells equal up to the attack rate): ``(cell key, rows, wall)`` each."""
+    results = play_cells(group[0][0], [(cell, episodes, seeds) for _, cell, episodes, seeds in group])
+    return [(job[1].key, rows, wall) for job, (rows, wall) in zip(group, results)]
+
+
+def group_jobs(jobs: list[Job]) -> list[list[Job]]:
+    """The jobs in groups of :func:`group_key` (in the order of each group's first job)."""
+    groups: dict[tuple, list[Job]] = {}
+    for job in jobs:
+        groups.setdefault((job[0], *group_key(job[1])), []).append(job)
+    return list(groups.values())
 
 
 def _worker_init(parent: int) -> None:
@@ -259,32 +303,37 @@ def run_tournament(
     beat = _Heartbeat(db, run)
     executor = _executor(backend, workers, address)
     try:
-        queue, waiting, in_flight = list(jobs), [], 0
+        queue, waiting, in_flight = group_jobs(jobs), [], 0
         while queue or waiting or in_flight:
             while queue and in_flight < executor.capacity:
-                job = queue.pop(0)
-                if not store.claim(t.name, job[1].key, run):
-                    waiting.append(job)  # another live run plays it
-                    continue
-                fresh = _missing(t, job[1], store.done_episodes(t.name).get(_coords(job[1]), {}))
-                if fresh is None:  # written by another run since this one started
-                    store.release_cell(t.name, job[1].key, run)
-                    summary["cells_by_others"] += 1
-                    bar.update(1)
-                    continue
-                executor.submit(fresh)
-                in_flight += 1
+                group = []
+                for job in queue.pop(0):
+                    if not store.claim(t.name, job[1].key, run):
+                        waiting.append(job)  # another live run plays it
+                        continue
+                    fresh = _missing(t, job[1], store.done_episodes(t.name).get(_coords(job[1]), {}))
+                    if fresh is None:  # written by another run since this one started
+                        store.release_cell(t.name, job[1].key, run)
+                        summary["cells_by_others"] += 1
+                        bar.update(1)
+                        continue
+                    group.append(fresh)
+                if group:
+                    executor.submit(group)
+                    in_flight += 1
             if not queue and not in_flight and waiting:
                 queue, waiting = _still_waiting(t, store, waiting, summary, bar)
+                queue = group_jobs(queue)
                 continue
-            for key, rows, wall in executor.poll(timeout=1.0):
+            for results in executor.poll(timeout=1.0):
                 in_flight -= 1
-                store.write_cell(rows, t.name, key, wall, backend, run=run)
-                summary["cells_played"] += 1
-                summary["episodes"] += len(rows)
-                bar.update(1)
-                if on_cell is not None:
-                    on_cell(key, len(rows))
+                for key, rows, wall in results:
+                    store.write_cell(rows, t.name, key, wall, backend, run=run)
+                    summary["cells_played"] += 1
+                    summary["episodes"] += len(rows)
+                    bar.update(1)
+                    if on_cell is not None:
+                        on_cell(key, len(rows))
         executor.close()
     except BaseException:
         executor.terminate()
@@ -343,7 +392,7 @@ def _progress_bar(n: int, name: str, enabled: bool) -> Any:
     return tqdm(total=n, desc=f"tournament {name}", unit="cell", disable=not enabled, file=sys.stderr, dynamic_ncols=True)
 
 
-Result = tuple[str, list, float]
+Result = list[tuple[str, list, float]]  # one group's (cell key, rows, wall) per cell
 
 
 class _Inline:
@@ -352,9 +401,9 @@ class _Inline:
     capacity = 1
 
     def __init__(self) -> None:
-        self._jobs: list[Job] = []
+        self._jobs: list[list[Job]] = []
 
-    def submit(self, job: Job) -> None:
+    def submit(self, job: list[Job]) -> None:
         self._jobs.append(job)
 
     def poll(self, timeout: float) -> list[Result]:
@@ -375,7 +424,7 @@ class _Pool:
         self._done: queue_mod.Queue = queue_mod.Queue()
         self._pool = ctx.Pool(workers, initializer=_worker_init, initargs=(os.getpid(),))
 
-    def submit(self, job: Job) -> None:
+    def submit(self, job: list[Job]) -> None:
         self._pool.apply_async(_play_job, (job,), callback=self._done.put, error_callback=self._done.put)
 
     def poll(self, timeout: float) -> list[Result]:
@@ -422,7 +471,7 @@ class _Ray:
         self._remote = ray.remote(num_cpus=1)(_play_job)
         self._pending: list = []
 
-    def submit(self, job: Job) -> None:
+    def submit(self, job: list[Job]) -> None:
         self._pending.append(self._remote.remote(job))
 
     def poll(self, timeout: float) -> list[Result]:
