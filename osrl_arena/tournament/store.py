@@ -4,7 +4,9 @@ A cell's episodes are written in one transaction, so a kill at any point loses a
 played, never a row already written. Rows hold nothing that varies between runs (timings live in the
 ``cells`` table), so the same config and seeds give the same rows on any backend. An export
 (:func:`export`) adds the timing to each row: ``cell_wall_s``, the wall seconds its cell took to play (summed
-over the runs that played parts of it), so a time quoted from a tournament is read off its committed rows.
+over the runs that played parts of it; cells played as one batch, :func:`osrl_arena.tournament.runner.play_cells`,
+share the batch's wall time in proportion to their task steps), so a time quoted from a tournament is read off its
+committed rows.
 
 A store is a file this package created: it carries a marker table (``osrl_arena_store``, with the schema
 version) and anything else is refused rather than written into. Rows are unique by their coordinates (a
