@@ -132,6 +132,16 @@ def test_larger_eps_table_regenerates_the_committed_doc(tmp_path: Path):
     assert out.read_text() == (REPO / "docs" / "larger_eps.md").read_text()
 
 
+def test_oracle_table_regenerates_the_committed_doc(tmp_path: Path):
+    out = tmp_path / "o.md"
+    data = REPO / "docs" / "data"
+    stores = ["shield_plus_robust", "drift_aware", "paad", "learned_shield", "learned_br", "learned_br_rest",
+              "larger_eps", "learned_br_larger_eps"]
+    dbs = [arg for s in stores for arg in ("--db", str(data / f"{s}.csv.gz"))]
+    assert _run("oracle_table.py", [*dbs, "--out", str(out)]) == 0
+    assert out.read_text() == (REPO / "docs" / "oracles.md").read_text()
+
+
 def test_psro_table_regenerates_the_committed_doc(tmp_path: Path):
     out = tmp_path / "p.md"
     argv = ["--config", str(REPO / "experiments" / "psro" / "invertedpendulum.toml"),
