@@ -78,9 +78,14 @@ def load_learned(path: str | os.PathLike[str], victim: Any = None, trust: bool =
 
 
 class LearnedAttacker(PolicyAgent):
-    """A trained attacker policy that outputs the perturbation (load it with :func:`load_learned`)."""
+    """A trained attacker policy that outputs the perturbation (load it with :func:`load_learned`).
+
+    It acts on the policy's mean. With ``noise_std`` set (the Gaussian's per-dimension std, as a best-response
+    scan evaluates a policy both ways: :mod:`osrl_arena.attacks.scan`) it samples instead, each row from its own
+    generator (seeded by ``reset``)."""
 
     role = "attacker"
+    noise_std: np.ndarray | None = None
 
     def setup(self, spec: ArenaSpec) -> None:
         check_policy(self.policy, self.history, "rl", spec)
@@ -91,6 +96,9 @@ class LearnedAttacker(PolicyAgent):
         x, allowed = split_attacker_obs(obs, spec, type(self).__name__)
         policy_in = self._frames.push(obs)
         a = np.asarray(self.policy.act(policy_in), dtype=np.float64).reshape(x.shape)
+        if self.noise_std is not None:
+            z = np.stack([rng.standard_normal(x.shape[-1]) for rng in self.rngs]).reshape(x.shape)
+            a = np.clip(a + self.noise_std * z, -1.0, 1.0)  # SB3 clips a sampled action to the action space
         a = np.where(np.isfinite(a), a, 0.0)
         a[~allowed] = 0.0
         lo, hi = ball_box(np.nan_to_num(x), spec)

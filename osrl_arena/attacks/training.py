@@ -26,6 +26,9 @@ A run lives in one folder (the layout of :mod:`osrl_arena.victims.training`)::
                                     so far and, with ``normalize``, the VecNormalize statistics (plain JSON)
     RUN/best/model.zip              the model with the best periodic victim return so far (+ score.json)
     RUN/final.zip, RUN/final.json   the model at the end of training
+    RUN/snapshots/step-STEPS.zip    with ``snapshot_every``: the policy every that many steps (+ _obs_norm.json),
+                                    what a scan selects among (:mod:`osrl_arena.attacks.scan`); ship one with
+                                    ``which="step-STEPS"``
     RUN/progress.csv                one line per evaluation: timesteps, wall s, mean and std victim return
     RUN/tb/                         TensorBoard logs
 
@@ -54,6 +57,7 @@ import csv
 import dataclasses
 import json
 import os
+import re
 import shlex
 import tempfile
 import time
@@ -71,6 +75,7 @@ from osrl_arena.env.tasks import get_task
 from osrl_arena.env.threat import SCHEDULES
 
 VEC_ENVS = ("subproc", "dummy")
+LR_SCHEDULES = ("constant", "linear")
 #: The roles a run may train, and the config fields a role's command does not take (the role itself, and what
 #: only the other role's runs use).
 TRAINED_ROLES = ("attacker", "shield")
@@ -106,6 +111,7 @@ class RoleTrainConfig:
     vec_env: str = field(default="subproc", metadata={"help": "subproc (one process per env) or dummy (in process)"})
     net_arch: list[int] = field(default_factory=lambda: [64, 64], metadata={"help": "hidden sizes of pi and vf"})
     learning_rate: float = field(default=3e-4, metadata={"help": "Adam learning rate"})
+    lr_schedule: str = field(default="constant", metadata={"help": "learning-rate schedule: constant, or linear (annealed from learning_rate to 0 over timesteps, as ATLA's adversaries)"})
     n_steps: int = field(default=1024, metadata={"help": "rollout steps per env between updates"})
     batch_size: int = field(default=256, metadata={"help": "PPO minibatch size"})
     n_epochs: int = field(default=10, metadata={"help": "PPO epochs per rollout"})
@@ -118,6 +124,7 @@ class RoleTrainConfig:
     checkpoint_every: int = field(default=20_000, metadata={"help": "checkpoint every this many steps"})
     eval_every: int = field(default=20_000, metadata={"help": "evaluate every this many steps"})
     eval_episodes: int = field(default=5, metadata={"help": "episodes per periodic evaluation"})
+    snapshot_every: int = field(default=0, metadata={"help": "keep the policy every this many steps as RUN/snapshots/step-STEPS.zip, for selection among checkpoints (0: none)"})
     torch_threads: int = field(default=1, metadata={"help": "torch threads per process"})
 
     def __post_init__(self) -> None:
@@ -147,6 +154,10 @@ class RoleTrainConfig:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if self.snapshot_every < 0:
+            raise ValueError(f"snapshot_every must be >= 0 (0: no snapshots), got {self.snapshot_every}")
         if self.vec_env not in VEC_ENVS:
             raise ValueError(f"vec_env must be one of {', '.join(VEC_ENVS)}, got {self.vec_env!r}")
         positive = ("paad_steps", "history", "timesteps", "n_envs", "rows", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
@@ -184,7 +195,8 @@ class RoleTrainConfig:
 
 
 # A run may be extended or checkpointed, evaluated and parallelised differently; anything else is another run.
-_FREE_FIELDS = ("timesteps", "checkpoint_every", "eval_every", "eval_episodes", "vec_env", "torch_threads")
+_FREE_FIELDS = ("timesteps", "checkpoint_every", "eval_every", "eval_episodes", "vec_env", "torch_threads",
+                "snapshot_every")
 
 
 def resolve_config(cfg: RoleTrainConfig) -> RoleTrainConfig:
@@ -426,7 +438,7 @@ def _progress_callback(cfg: RoleTrainConfig, run: Path, meta: dict[str, Any], no
             self.start_wall = float(meta.get("wall_s", 0.0))
             worst = np.inf if cfg.role == "attacker" else -np.inf
             self.best = float(meta["best"]) if meta.get("best") is not None else worst
-            self.last_ck = self.last_eval = int(meta.get("timesteps", 0))
+            self.last_ck = self.last_eval = self.last_snapshot = int(meta.get("timesteps", 0))
             self.session_steps0 = self.last_ck
             self.eval_env: gym.Env | None = None
 
@@ -445,6 +457,19 @@ def _progress_callback(cfg: RoleTrainConfig, run: Path, meta: dict[str, Any], no
                 self.evaluate()
             if final or t // cfg.checkpoint_every > self.last_ck // cfg.checkpoint_every:
                 self.save_checkpoint()
+            if cfg.snapshot_every and t // cfg.snapshot_every > self.last_snapshot // cfg.snapshot_every:
+                self.save_snapshot()
+
+        def save_snapshot(self) -> None:
+            t = self.last_snapshot = self.model.num_timesteps
+            folder = run / "snapshots"
+            folder.mkdir(exist_ok=True)
+            stats = norm_of()
+            if stats is not None:  # the statistics first: a snapshot is its zip, which names the step
+                _write_json(folder / f"step-{t}_obs_norm.json", stats)
+            tmp = folder / f".step-{t}.zip.tmp"
+            self.model.save(tmp)
+            os.replace(tmp, folder / f"step-{t}.zip")
 
         def evaluate(self) -> None:
             t = self.model.num_timesteps
@@ -498,13 +523,26 @@ def _progress_callback(cfg: RoleTrainConfig, run: Path, meta: dict[str, Any], no
     return _Progress()
 
 
+@dataclass(frozen=True)
+class _Linear:
+    """A learning rate annealed linearly to 0: ``start * progress_remaining`` (picklable, unlike a lambda)."""
+
+    start: float
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.start * progress_remaining
+
+
 def _ppo(cfg: RoleTrainConfig, venv: Any, tb: str) -> Any:
     from stable_baselines3 import PPO
 
+    # SB3 calls the schedule with the progress remaining, 1 - steps / total steps (total: cfg.timesteps, also
+    # on a resumed run), so the linear schedule anneals to 0 at cfg.timesteps.
+    lr: Any = cfg.learning_rate if cfg.lr_schedule == "constant" else _Linear(cfg.learning_rate)
     return PPO(
         "MlpPolicy",
         venv,
-        learning_rate=cfg.learning_rate,
+        learning_rate=lr,
         n_steps=cfg.n_steps,
         batch_size=cfg.batch_size,
         n_epochs=cfg.n_epochs,
@@ -660,6 +698,13 @@ def _shipped_model(run: Path, which: str | None) -> tuple[str, Path, int, float,
             raise FileNotFoundError(f"expected {model_zip} and {score}; use --which final or train longer")
         meta = json.loads(score.read_text())
         norm_file = run / "best" / "obs_norm.json"
+    elif _STEP_RE.match(which):
+        model_zip = run / "snapshots" / f"{which}.zip"
+        if not model_zip.is_file():
+            have = ", ".join(w for w, *_ in run_models(run)) or "none"
+            raise FileNotFoundError(f"expected {model_zip}; the run's models: {have}")
+        meta = {"timesteps": int(which[len("step-"):]), "wall_s": _progress_wall(run, int(which[len("step-"):]))}
+        norm_file = run / "snapshots" / f"{which}_obs_norm.json"
     elif which == "final":
         model_zip, final = run / "final.zip", run / "final.json"
         if not model_zip.is_file() or not final.is_file():
@@ -667,9 +712,92 @@ def _shipped_model(run: Path, which: str | None) -> tuple[str, Path, int, float,
         meta = json.loads(final.read_text())
         norm_file = run / "final_obs_norm.json"
     else:
-        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+        raise ValueError(f"which must be 'best', 'final' or 'step-STEPS' (a snapshot), got {which!r}")
     norm = json.loads(norm_file.read_text()) if norm_file.is_file() else None
     return which, model_zip, int(meta["timesteps"]), float(meta["wall_s"]), norm
+
+
+_STEP_RE = re.compile(r"^step-[0-9]+$")
+
+
+def _progress_wall(run: Path, steps: int) -> float:
+    """The wall seconds ``RUN/progress.csv`` records at the evaluation of ``steps`` (or the last one before)."""
+    wall = 0.0
+    path = run / "progress.csv"
+    if path.is_file():
+        for row in csv.reader(path.read_text().splitlines()):
+            if row and int(row[0]) <= steps:
+                wall = float(row[1])
+    return wall
+
+
+def run_models(run: str | os.PathLike[str]) -> list[tuple[str, int, Path, dict[str, Any] | None]]:
+    """``(which, timesteps, model zip, normalisation stats)`` of every snapshot of a run, by step, then its final
+    model where no snapshot holds that step."""
+    run = Path(run)
+    out = []
+    for path in (run / "snapshots").glob("step-*.zip"):
+        if _STEP_RE.match(path.stem):
+            norm_file = path.with_name(f"{path.stem}_obs_norm.json")
+            out.append((path.stem, int(path.stem[len("step-"):]), path,
+                        json.loads(norm_file.read_text()) if norm_file.is_file() else None))
+    out.sort(key=lambda m: m[1])
+    final, final_json = run / "final.zip", run / "final.json"
+    if final.is_file() and final_json.is_file():
+        steps = int(json.loads(final_json.read_text())["timesteps"])
+        norm_file = run / "final_obs_norm.json"
+        if steps not in {m[1] for m in out}:
+            out.append(("final", steps, final, json.loads(norm_file.read_text()) if norm_file.is_file() else None))
+    return out
+
+
+def _card_core(cfg: RoleTrainConfig, name: str, spaces: Any, norm: Mapping[str, Any] | None) -> dict[str, Any]:
+    """What the safe loader needs of a card: format, role, task, method, history, action bounds and the
+    baked-in observation normalisation."""
+    card: dict[str, Any] = {
+        "format": _CARD_FORMAT[cfg.role],
+        "name": name,
+        "role": cfg.role,
+        "task": cfg.task,
+        "algo": "ppo",
+        **({"method": cfg.method} if cfg.role == "attacker" else {}),
+        "history": cfg.history,
+        "action_low": [-1.0] * spaces.act_shape[0],
+        "action_high": [1.0] * spaces.act_shape[0],
+    }
+    if norm is not None:
+        card.update({k: norm[k] for k in ("obs_mean", "obs_var", "clip_obs", "obs_epsilon")})
+    return card
+
+
+def load_run_model(cfg: RoleTrainConfig, model_zip: str | os.PathLike[str], norm: Mapping[str, Any] | None,
+                   folder: str | os.PathLike[str], sampled: bool = False) -> Any:
+    """The attacker a run's model zip plays, loaded as a shipped one is (slimmed zip and card written to
+    ``folder``, then ``make_attacker('learned:...')``: nothing is unpickled). ``sampled``: it samples from the
+    policy's Gaussian (its ``log_std``), each row from its own seeded generator, instead of acting on the mean."""
+    from osrl_arena.artifacts import file_sha256
+    from osrl_arena.attacks.registry import make_attacker
+    from osrl_arena.victims import sb3
+
+    if cfg.role != "attacker" or cfg.method != "rl":
+        raise ValueError(f"load_run_model plays rl attackers; this run is a {cfg.role} run of method {cfg.method!r}")
+    original = sb3.read_artifact(Path(model_zip))
+    slim = sb3.slim_zip(original)
+    folder = Path(folder)
+    stem = f"candidate-{file_sha256(model_zip)[:16]}"
+    zip_path = folder / f"{stem}.zip"
+    zip_path.write_bytes(slim)
+    art = sb3.read_artifact(zip_path, slim)
+    card = {**_card_core(cfg, stem, sb3.artifact_spaces(art), norm), "sha256": art.sha256}
+    (folder / f"{stem}.json").write_text(json.dumps(card, allow_nan=False))
+    victim, _, _ = _agents(cfg)
+    agent = make_attacker(f"learned:{zip_path}", victim)
+    if sampled:
+        log_std = original.state.get("log_std")
+        if log_std is None:
+            raise ValueError(f"{model_zip} holds no log_std: it is not a Gaussian PPO policy, so it cannot be sampled")
+        agent.noise_std = np.exp(log_std.detach().cpu().numpy().astype(np.float64))
+    return agent
 
 
 def ship_role(
@@ -732,19 +860,7 @@ def ship_role(
     slim = sb3.slim_zip(original)
     art = sb3.read_artifact(zip_out, slim)
     spaces = sb3.artifact_spaces(art)
-    card: dict[str, Any] = {
-        "format": _CARD_FORMAT[cfg.role],
-        "name": name,
-        "role": cfg.role,
-        "task": cfg.task,
-        "algo": "ppo",
-        **({"method": cfg.method} if cfg.role == "attacker" else {}),
-        "history": cfg.history,
-        "action_low": [-1.0] * spaces.act_shape[0],
-        "action_high": [1.0] * spaces.act_shape[0],
-    }
-    if norm is not None:
-        card.update({k: norm[k] for k in ("obs_mean", "obs_var", "clip_obs", "obs_epsilon")})
+    card = _card_core(cfg, name, spaces, norm)
     built = sb3.build_policy(art, card, None, None)
     # What the policy was trained against: an attacker's shield, a shield's attacker (with its files' hashes).
     against = (
@@ -819,10 +935,12 @@ __all__ = [
     "RoleTrainConfig",
     "evaluate_in_batch_role_env",
     "evaluate_in_role_env",
+    "load_run_model",
     "make_batch_role_env",
     "make_role_env",
     "make_vec_env",
     "resolve_config",
+    "run_models",
     "ship_role",
     "train_role",
     "train_command",

@@ -1,11 +1,13 @@
 """Subcommands of ``osrl-arena`` that train a role: ``train-attacker``, ``ship-attacker``, ``train-shield``,
-``ship-shield``.
+``ship-shield``, and ``scan-attacker`` (the best-response recipe: :mod:`osrl_arena.attacks.scan`).
 
 ::
 
     osrl-arena train-attacker --victim ddpg-invertedpendulum --eps 1.5 --timesteps 300000 \\
         --run runs/attackers/ddpg-invertedpendulum-eps1.5 --ship attacker-ddpg-invertedpendulum-eps1.5
     osrl-arena ship-attacker --run runs/attackers/ddpg-invertedpendulum-eps1.5 --name attacker-...
+    osrl-arena scan-attacker --victim zhang2020-ddpg-hopper --eps 0.075 --eps-unit scale --timesteps 1000000 \
+        --snapshot-every 250000 --workers 2 --run runs/scans/hopper --ship br-zhang2020-ddpg-hopper-scan
     osrl-arena train-shield --victim ddpg-invertedpendulum --attacker "mix(uniform:0.5,fgsm-critic:0.5)" \\
         --run runs/shields/ddpg-invertedpendulum --ship shield-ddpg-invertedpendulum
 
@@ -27,9 +29,10 @@ _TYPES: dict[str, type] = {"str": str, "int": int, "float": float, "str | None":
                            "int | None": int}
 
 
-def add_train_arguments(parser: argparse.ArgumentParser, role: str = "attacker") -> None:
-    """Add ``--run``, one option per field of ``RoleTrainConfig`` that a ``role`` run takes, and the shipping
-    options.
+def add_train_arguments(parser: argparse.ArgumentParser, role: str = "attacker", skip: tuple[str, ...] = (),
+                        defaults: dict[str, Any] | None = None) -> None:
+    """Add ``--run``, one option per field of ``RoleTrainConfig`` that a ``role`` run takes (but ``skip``; with
+    ``defaults`` in place of the config's), and the shipping options.
 
     The run folder is stored as ``args.run_dir``: ``args.run`` is the dispatcher's subcommand function.
     """
@@ -39,7 +42,7 @@ def add_train_arguments(parser: argparse.ArgumentParser, role: str = "attacker")
     parser.add_argument("--run", dest="run_dir", metavar="RUN", type=Path, required=True,
                         help="run folder (checkpoints, TensorBoard logs, best model)")
     for f in dataclasses.fields(RoleTrainConfig):
-        if f.name in NOT_FOR_ROLE[role]:
+        if f.name in NOT_FOR_ROLE[role] or f.name in skip:
             continue
         flag = "--" + f.name.replace("_", "-")
         text = f.metadata.get("help", "")
@@ -47,6 +50,7 @@ def add_train_arguments(parser: argparse.ArgumentParser, role: str = "attacker")
             parser.add_argument(flag, required=True, help=text)
             continue
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        default = (defaults or {}).get(f.name, default)
         if str(f.type) == "bool":
             parser.add_argument(flag, action="store_true", help=text)
         elif str(f.type) == "list[int]":
@@ -125,6 +129,43 @@ def run_train(args: argparse.Namespace) -> int:
     return _ship(args, args.ship) if args.ship else 0
 
 
+#: What a scan varies (its own options) and the recipe's defaults for the rest (ATLA's adversary settings).
+_SCANNED = ("learning_rate", "ent_coef", "seed")
+_SCAN_DEFAULTS = {"clip_range": 0.4, "lr_schedule": "linear", "timesteps": 1_000_000, "snapshot_every": 250_000,
+                  "n_envs": 1, "rows": 16, "checkpoint_every": 50_000, "eval_every": 50_000}
+
+
+def run_scan(args: argparse.Namespace) -> int:
+    """``scan-attacker``: train (or resume) the scan, judge every snapshot, ship the strongest with ``--ship``."""
+    from osrl_arena.attacks.scan import evaluate_scan, parse_grid, ship_scan, train_scan
+    from osrl_arena.attacks.training import RoleTrainConfig
+
+    if args.which:
+        raise ValueError("a scan ships the snapshot its selection picks: --which does not apply (drop it)")
+    if args.select_episodes < 1:
+        raise ValueError(f"--select-episodes must be >= 1, got {args.select_episodes}")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    names = [f.name for f in dataclasses.fields(RoleTrainConfig) if hasattr(args, f.name) and f.name not in _SCANNED]
+    base = RoleTrainConfig(**{name: getattr(args, name) for name in names})
+    grid = parse_grid(args.learning_rates, args.ent_coefs, args.seeds)
+    train_scan(base, grid, args.run_dir, workers=args.workers)
+    record = evaluate_scan(base, grid, args.run_dir, episodes=args.select_episodes)
+    best = record["selected"]
+    print(f"selected {best['candidate']} {best['which']} ({best['timesteps']} steps): victim return "
+          f"{best['deterministic']['mean']:.1f} over {record['episodes']} episodes acting on the mean "
+          f"({best['sampled']['mean']:.1f} sampling); {Path(args.run_dir) / 'scan.json'}")
+    if not args.ship:
+        return 0
+    card_path = ship_scan(args.run_dir, args.ship, episodes=args.ship_episodes, policies=args.policies,
+                          overwrite=args.overwrite, notes=args.notes)
+    ev = json.loads(card_path.read_text())["evaluation"]
+    print(f"shipped {args.ship}: victim return over {ev['episodes']} card episodes: learned "
+          f"{ev['learned']['mean']:.1f}, uniform {ev['uniform']['mean']:.1f}, clean {ev['clean']['mean']:.1f}; "
+          f"card {card_path}")
+    return 0
+
+
 def run_ship(args: argparse.Namespace) -> int:
     """``ship-attacker`` / ``ship-shield``: slimmed zip + card (with its evaluation) into the policies folder."""
     return _ship(args, args.name)
@@ -166,3 +207,21 @@ def register(subparsers: Any) -> None:
         ship.add_argument("--name", required=True, help=f"{role} name, e.g. {example}")
         _add_ship_options(ship)
         ship.set_defaults(run=run_ship, role=role)
+
+    scan = subparsers.add_parser(
+        "scan-attacker", help="the best-response recipe: a scan of PPO settings x seeds, the strongest snapshot shipped",
+        description="Train best responses over learning rates x entropy bonuses x seeds (each an ordinary resumable "
+        "run folder RUN/lr..-ent..-seed../, --workers at a time), judge every snapshot over --select-episodes seeded "
+        "episodes acting on the policy's mean and sampling, write RUN/scan.json, and with --ship ship the snapshot "
+        "with the lowest victim return, the scan on its card. Defaults are the recipe's (clip 0.4, linearly "
+        "annealed lr, 1M steps, a snapshot every 250k, the batched role view of 16 rows); re-run to resume.")
+    add_train_arguments(scan, "attacker", skip=_SCANNED, defaults=_SCAN_DEFAULTS)
+    scan.add_argument("--learning-rates", type=float, nargs="+", default=[3e-4, 1e-3, 3e-3],
+                      help="PPO learning rates scanned (default: 3e-4 1e-3 3e-3)")
+    scan.add_argument("--ent-coefs", type=float, nargs="+", default=[0.0, 3e-4],
+                      help="entropy bonuses scanned (default: 0 3e-4)")
+    scan.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="seeds per setting (default: 0 1)")
+    scan.add_argument("--workers", type=int, default=1, help="candidates trained at once, one process each (default: 1)")
+    scan.add_argument("--select-episodes", type=int, default=50,
+                      help="seeded episodes per snapshot and mode of the selection (default: 50)")
+    scan.set_defaults(run=run_scan)
