@@ -60,6 +60,19 @@ def _fingerprint() -> str:
     return numerics_fingerprint()
 
 
+def _card_numerics(card: str) -> str | None:
+    """The ``numerics`` a shipped card records (None for a card made before cards recorded it, or no card)."""
+    import json
+
+    from osrl_arena.victims import policies_dir
+
+    path = policies_dir() / f"{card}.json"
+    try:
+        return json.loads(path.read_text()).get("numerics")
+    except (OSError, ValueError):
+        return None
+
+
 @pytest.fixture(scope="session")
 def check_replay():
     """``check(card_name, seed, got, carded)``: a shipped card's episode, played again here, returns what was
@@ -68,7 +81,9 @@ def check_replay():
     A card's figures were measured on the machine that made it; a chaotic task turns another CPU's last bits
     into another episode (a sign of a gradient flips, a hopper falls a step sooner). So the expected return is
     the one ``tests/data/replays.json`` records for this process's :func:`osrl_arena.rows.numerics_fingerprint`
-    when it records one, else the card's own (the numerics it was made with). ``OSRL_RECORD_REPLAYS=1`` records
+    when it records one, else the card's own (the numerics it was made with). A card that names its numerics
+    (``numerics``, written by ``ship_role``) and was made under others than this process's, with no replay recorded
+    for this one, is skipped, saying so: no figure from here is known to check it against. ``OSRL_RECORD_REPLAYS=1`` records
     what this machine gives instead of checking (run with ``-n 0``:
     ``OSRL_RECORD_REPLAYS=1 python -m pytest -n 0 -k shipped``), to be committed with the fingerprint it names.
     """
@@ -87,6 +102,11 @@ def check_replay():
                 f.write("\n")
             return
         entry = table.get(fp, {}).get(card)
+        made_under = _card_numerics(card)
+        if entry is None and made_under is not None and made_under != fp:
+            pytest.skip(f"{card}: its card was measured under numerics {made_under}, and tests/data/replays.json records "
+                        f"no replay for this machine's ({fp}); record one with OSRL_RECORD_REPLAYS=1 python -m pytest "
+                        "-n 0 -k shipped")
         want = carded if entry is None else entry["return"]
         if entry is not None:
             assert entry["seed"] == seed and entry["carded"] == carded, (

@@ -72,6 +72,9 @@ def test_shipped_card(shipped: tuple[Path, Path, str]) -> None:
     assert card["timesteps"] == 256 and card["obs_shape"] == [4 + 3] and card["action_shape"] == [4]
     assert card["command"].startswith("osrl-arena train-attacker --run ")
     assert {"torch", "stable_baselines3", "gymnasium", "mujoco"} <= set(card["versions"])
+    from osrl_arena.rows import numerics_fingerprint
+
+    assert card["numerics"] == numerics_fingerprint()  # what its episodes replay under (tests/conftest.py)
     ev = card["evaluation"]
     assert ev["episodes"] == 2 and set(ev) >= {"learned", "clean", "uniform", "beats_uniform"}
     assert ev["clean"]["returns"] == [50.0, 50.0]  # the clean victim balances for all 50 steps

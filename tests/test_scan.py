@@ -99,6 +99,17 @@ def test_sampling_is_seeded_per_row_and_differs_from_the_mean(scanned, tmp_path)
     assert agent.noise_std is not None and agent.noise_std.shape == (4,) and np.all(agent.noise_std > 0)
 
 
+def test_judging_in_parallel_workers_gives_the_same_record(scanned):
+    from osrl_arena.attacks.scan import ScanGrid, evaluate_scan
+
+    run, _, _ = scanned
+    saved = json.loads((run / "scan_config.json").read_text())
+    record = json.loads((run / "scan.json").read_text())
+    again = evaluate_scan(RoleTrainConfig(**saved["base"]), ScanGrid(**saved["grid"]), run, episodes=3, workers=2,
+                          log=lambda _: None)
+    assert again == record
+
+
 def test_the_linear_schedule_anneals_the_learning_rate_to_zero():
     from stable_baselines3.common.vec_env import DummyVecEnv
 

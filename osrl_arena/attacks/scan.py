@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing as mp
 import os
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
@@ -35,6 +36,8 @@ from osrl_arena.attacks.training import (RoleTrainConfig, load_run_model, resolv
 #: Seeds of the selection episodes: SELECT_SEED + i.
 SELECT_SEED = 20_000
 SCAN_FORMAT = "osrl_arena attacker scan v1"
+#: Workers start from a fresh interpreter (as the tournament's do), never a fork of one holding torch's threads.
+_CONTEXT = mp.get_context("forkserver")
 RULE = ("the snapshot (any candidate, any step) with the lowest mean victim return over the selection episodes, "
         "the policy acting on its mean (as a shipped attacker acts); ties: the earlier candidate, then the earlier "
         "step")
@@ -113,7 +116,7 @@ def train_scan(base: RoleTrainConfig, grid: ScanGrid, run: str | os.PathLike[str
     _check_same_scan(run, base, grid)
     if workers <= 1:
         return [Path(_train_one(asdict(cfg), str(run / name))) for name, cfg in jobs]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=_CONTEXT) as pool:
         futures = [pool.submit(_train_one, asdict(cfg), str(run / name)) for name, cfg in jobs]
         return [Path(f.result()) for f in futures]
 
@@ -122,32 +125,49 @@ def _stats(returns: np.ndarray) -> dict[str, Any]:
     return {"mean": float(np.mean(returns)), "std": float(np.std(returns))}
 
 
-def evaluate_scan(base: RoleTrainConfig, grid: ScanGrid, run: str | os.PathLike[str], episodes: int = 50,
-                  log: Any = print) -> dict[str, Any]:
-    """Judge every snapshot of every trained candidate (see the module docstring); write and return
-    ``RUN/scan.json``."""
+def _evaluate_one(config: dict[str, Any], name: str, which: str, steps: int, model_zip: str,
+                  norm: dict[str, Any] | None, episodes: int) -> dict[str, Any]:
+    """One snapshot's row of the scan record (top-level with plain arguments: it runs in a worker process)."""
     from osrl_arena.attacks.training import _agents
 
+    cfg = RoleTrainConfig(**config)
+    victim, shield, _ = _agents(cfg)
+    row: dict[str, Any] = {"candidate": name, "which": which, "timesteps": steps}
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode, sampled in (("deterministic", False), ("sampled", True)):
+            agent = load_run_model(cfg, model_zip, norm, Path(tmp), sampled=sampled)
+            row[mode] = _stats(victim_returns(agent, victim, shield, cfg, episodes, seed=SELECT_SEED))
+    return row
+
+
+def evaluate_scan(base: RoleTrainConfig, grid: ScanGrid, run: str | os.PathLike[str], episodes: int = 50,
+                  workers: int = 1, log: Any = print) -> dict[str, Any]:
+    """Judge every snapshot of every trained candidate (see the module docstring), ``workers`` snapshots at a
+    time; write and return ``RUN/scan.json``. The record is the same for any ``workers``: each snapshot's episodes
+    are seeded alone."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     run = Path(run)
     base = resolve_config(base)
-    results = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for name, cfg in candidates(base, grid):
-            folder = run / name
-            models = run_models(folder)
-            if not models:
-                raise FileNotFoundError(f"{folder} has no snapshot or final model: train the scan first")
-            for which, steps, model_zip, norm in models:
-                victim, shield, _ = _agents(cfg)
-                row: dict[str, Any] = {"candidate": name, "which": which, "timesteps": steps}
-                for mode, sampled in (("deterministic", False), ("sampled", True)):
-                    agent = load_run_model(cfg, model_zip, norm, Path(tmp), sampled=sampled)
-                    row[mode] = _stats(victim_returns(agent, victim, shield, cfg, episodes, seed=SELECT_SEED))
-                results.append(row)
-                log(f"scan {run.name}: {name} {which} ({steps} steps): victim return {row['deterministic']['mean']:.1f} "
-                    f"acting on the mean, {row['sampled']['mean']:.1f} sampling")
+    jobs = []
+    for name, cfg in candidates(base, grid):
+        models = run_models(run / name)
+        if not models:
+            raise FileNotFoundError(f"{run / name} has no snapshot or final model: train the scan first")
+        jobs += [(asdict(cfg), name, which, steps, str(model_zip), norm, episodes)
+                 for which, steps, model_zip, norm in models]
+
+    def logged(row: dict[str, Any]) -> dict[str, Any]:
+        log(f"scan {run.name}: {row['candidate']} {row['which']} ({row['timesteps']} steps): victim return "
+            f"{row['deterministic']['mean']:.1f} acting on the mean, {row['sampled']['mean']:.1f} sampling")
+        return row
+
+    if workers <= 1:
+        results = [logged(_evaluate_one(*job)) for job in jobs]
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=_CONTEXT) as pool:
+            futures = [pool.submit(_evaluate_one, *job) for job in jobs]
+            results = [logged(f.result()) for f in futures]
     best = min(range(len(results)), key=lambda i: (results[i]["deterministic"]["mean"], i))
     record = {"format": SCAN_FORMAT, "grid": {k: list(v) for k, v in asdict(grid).items()},
               "base": {k: v for k, v in asdict(base).items() if k not in ("learning_rate", "ent_coef", "seed")},

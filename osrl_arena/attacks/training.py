@@ -836,6 +836,7 @@ def ship_role(
     from osrl_arena.agents import NoAttack
     from osrl_arena.attacks.registry import make_attacker
     from osrl_arena.errors import ArtifactError
+    from osrl_arena.rows import numerics_fingerprint
     from osrl_arena.shields.presets import make_shield, shield_sha256
     from osrl_arena.victims import sb3
 
@@ -891,6 +892,8 @@ def ship_role(
             "sha256": art.sha256,
             "zip_bytes": len(slim),
             "versions": sb3.card_versions(),
+            # The floating point the card's episodes were measured with: a chaotic task replays them only there.
+            "numerics": numerics_fingerprint(),
             "sb3_artifact_version": original.entries.get("_stable_baselines3_version", b"?").decode(errors="replace"),
             "source": str(model_zip),
             "notes": notes,

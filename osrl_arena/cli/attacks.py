@@ -150,7 +150,7 @@ def run_scan(args: argparse.Namespace) -> int:
     base = RoleTrainConfig(**{name: getattr(args, name) for name in names})
     grid = parse_grid(args.learning_rates, args.ent_coefs, args.seeds)
     train_scan(base, grid, args.run_dir, workers=args.workers)
-    record = evaluate_scan(base, grid, args.run_dir, episodes=args.select_episodes)
+    record = evaluate_scan(base, grid, args.run_dir, episodes=args.select_episodes, workers=args.workers)
     best = record["selected"]
     print(f"selected {best['candidate']} {best['which']} ({best['timesteps']} steps): victim return "
           f"{best['deterministic']['mean']:.1f} over {record['episodes']} episodes acting on the mean "
@@ -221,7 +221,8 @@ def register(subparsers: Any) -> None:
     scan.add_argument("--ent-coefs", type=float, nargs="+", default=[0.0, 3e-4],
                       help="entropy bonuses scanned (default: 0 3e-4)")
     scan.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="seeds per setting (default: 0 1)")
-    scan.add_argument("--workers", type=int, default=1, help="candidates trained at once, one process each (default: 1)")
+    scan.add_argument("--workers", type=int, default=1,
+                      help="candidates trained (and snapshots judged) at once, one process each (default: 1)")
     scan.add_argument("--select-episodes", type=int, default=50,
                       help="seeded episodes per snapshot and mode of the selection (default: 50)")
     scan.set_defaults(run=run_scan)
