@@ -52,7 +52,8 @@ def add_train_arguments(parser: argparse.ArgumentParser, role: str = "attacker",
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
         default = (defaults or {}).get(f.name, default)
         if str(f.type) == "bool":
-            parser.add_argument(flag, action="store_true", help=text)
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default,
+                                help=f"{text} (default: {'on' if default else 'off'})")
         elif str(f.type) == "list[int]":
             parser.add_argument(flag, type=int, nargs="+", default=default, help=f"{text} (default: {default})")
         else:
@@ -132,7 +133,8 @@ def run_train(args: argparse.Namespace) -> int:
 #: What a scan varies (its own options) and the recipe's defaults for the rest (ATLA's adversary settings).
 _SCANNED = ("learning_rate", "ent_coef", "seed")
 _SCAN_DEFAULTS = {"clip_range": 0.4, "lr_schedule": "linear", "timesteps": 1_000_000, "snapshot_every": 250_000,
-                  "n_envs": 1, "rows": 16, "checkpoint_every": 50_000, "eval_every": 50_000}
+                  "normalize": True, "n_envs": 1, "rows": 16, "n_steps": 256, "batch_size": 512,
+                  "checkpoint_every": 40_960, "eval_every": 81_920, "eval_episodes": 16}
 
 
 def run_scan(args: argparse.Namespace) -> int:
@@ -214,7 +216,8 @@ def register(subparsers: Any) -> None:
         "run folder RUN/lr..-ent..-seed../, --workers at a time), judge every snapshot over --select-episodes seeded "
         "episodes acting on the policy's mean and sampling, write RUN/scan.json, and with --ship ship the snapshot "
         "with the lowest victim return, the scan on its card. Defaults are the recipe's (clip 0.4, linearly "
-        "annealed lr, 1M steps, a snapshot every 250k, the batched role view of 16 rows); re-run to resume.")
+        "annealed lr, 1M steps, a snapshot every 250k, observations normalised, the batched role view of 16 rows with "
+        "256-step rollouts, as the shipped best responses were trained); re-run to resume.")
     add_train_arguments(scan, "attacker", skip=_SCANNED, defaults=_SCAN_DEFAULTS)
     scan.add_argument("--learning-rates", type=float, nargs="+", default=[3e-4, 1e-3, 3e-3],
                       help="PPO learning rates scanned (default: 3e-4 1e-3 3e-3)")
