@@ -105,3 +105,18 @@ def test_worst_case_table_marks_the_rows_resting_on_a_failed_oracle(tmp_path, fa
     else:
         assert bare.endswith("| beats: 50.0 < 60.0 (uniform) |") and "\u2020" not in bare
         assert "2 of 2 beat" in text and "resting on failed oracles" not in text
+
+
+def test_the_report_marks_the_columns_whose_own_best_responses_all_failed(tmp_path):
+    from osrl_arena.leaderboard.report import failed_columns
+    from osrl_arena.leaderboard.tables import build_leaderboard, summary_table
+
+    ids = _cards(tmp_path)
+    df = _rows(ids)
+    board = build_leaderboard(df, reps=20)
+    assert failed_columns(df, board) == {("Hopper-v5", 0.1): frozenset({"passthrough"})}  # one victim: shield columns
+    by_defender = build_leaderboard(df, by="defender", reps=20)
+    assert failed_columns(df, by_defender) == {("Hopper-v5", 0.1): frozenset({"vic-hopper"})}
+    t = summary_table(board.sections[0], failed_oracles=failed_columns(df, board)[("Hopper-v5", 0.1)])
+    marked = {row[1]: row[6].endswith("\u2020") for row in t.rows}
+    assert marked == {"passthrough": True, "osrl-drift": False}

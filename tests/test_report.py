@@ -58,9 +58,10 @@ def test_summary_gives_each_defenders_worst_case_frontier_and_game():
     assert list(f["frontier"]) == [True, False, True] and list(f["worst_n"]) == [2, 2, 2]
     assert f.loc["learned:policies/b.zip", "weight"] == pytest.approx(1.0)  # b guarantees 0.6 against both
     names = player_names(df)
-    t = summary_table(s, name=lambda p: names.get(p, p), failed_oracles={br})
+    t = summary_table(s, name=lambda p: names.get(p, p), failed_oracles={"learned:policies/b.zip"})
     assert t.title.startswith("T-v0, eps = 1: game value 0.60;")
-    assert t.rows[0][1:3] == ("b", "0.90") and t.rows[0][6] == "br-v-b \u2020"  # card names, the failed oracle marked
+    # card names; the worst case of the column whose own best responses all failed is marked
+    assert t.rows[0][1:3] == ("b", "0.90") and t.rows[0][6] == "br-v-b \u2020"
     assert t.rows[2][6] == "a"
     plain = summary_table(s)
     assert plain.rows[0][1] == "learned:policies/b.zip" and plain.rows[0][6] == br  # full ids for the Markdown

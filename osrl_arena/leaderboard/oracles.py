@@ -62,6 +62,8 @@ def oracle_verdicts(df: pd.DataFrame) -> pd.DataFrame:
     out = []
     shield_ids = df["shield_id"] if "shield_id" in df.columns else df["shield"]
     df = df.assign(_shield_id=shield_ids.astype(str))
+    if "eps_unit" not in df.columns:  # a store from before eps units
+        df = df.assign(eps_unit="raw")
     for (task, eps, unit), g in df.groupby(["task", "eps", "eps_unit"], sort=True):
         for attacker in sorted(a for a in g["attacker"].unique() if is_learned(a)):
             card = attacker_card(attacker)

@@ -26,7 +26,7 @@ import html
 import io
 import json
 import re
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -39,7 +39,7 @@ from matplotlib.figure import Figure
 from osrl_arena.leaderboard import interactive as V
 from osrl_arena.leaderboard import metrics as M
 from osrl_arena.leaderboard.io import check_report_folder
-from osrl_arena.leaderboard.names import abbreviate, player_names
+from osrl_arena.leaderboard.names import abbreviate, defender_name, player_names
 from osrl_arena.leaderboard.tables import (
     FAILED_ORACLE_MARK,
     LADDER_LABEL,
@@ -413,7 +413,7 @@ def write_report(
     reps: int = 2000,
     conf: float = 0.95,
     figure5_value: Literal["norm_return", "return"] = "norm_return",
-    failed_oracles: Collection[str] = (),
+    failed_oracles: Mapping[tuple[str, float], Collection[str]] | None = None,
 ) -> tuple[Path, Path]:
     """Write the leaderboard report of episode rows to ``out_dir``.
 
@@ -424,9 +424,9 @@ def write_report(
         task: only this task; default all.
         rng: seed or Generator for bootstraps and the ladder.
         figure5_value: plot normalised or raw returns in Figure 5.
-        failed_oracles: attacker ids (as in the store) of learned best responses that failed as oracles (did
-            not beat the fixed attacks against their own defence): a worst case they give is marked in the
-            summary. The store does not record this; the caller says it.
+        failed_oracles: per (task, eps), the matrix columns (shield or defender ids) whose own learned best
+            responses all failed as oracles: their worst case is marked in the summary. Default: judged from
+            the rows and the learned attackers' cards (:func:`failed_columns`).
 
     Returns:
         ``(md_path, html_path)``.
@@ -441,7 +441,8 @@ def write_report(
     def name(player: str) -> str:
         return names.get(player, player)
 
-    failed = frozenset(map(str, failed_oracles))
+    failed = failed_columns(df, board) if failed_oracles is None else {
+        k: frozenset(map(str, v)) for k, v in failed_oracles.items()}
     (out / "figures").mkdir(parents=True, exist_ok=True)
     section_plots: dict[int, list[_Plot]] = {}
     for k, s in enumerate(board.sections):
@@ -470,6 +471,23 @@ def write_report(
     return md_path, html_path
 
 
+def failed_columns(df: pd.DataFrame, board: Leaderboard) -> dict[tuple[str, float], frozenset[str]]:
+    """Per (task, eps) of ``board``, the matrix columns whose own learned best responses (judged from ``df`` and
+    the learned attackers' cards: :func:`osrl_arena.leaderboard.oracles.oracle_verdicts`) all failed as oracles."""
+    from osrl_arena.leaderboard.oracles import failed_defenders, oracle_verdicts
+
+    failed = {k for k, f in failed_defenders(oracle_verdicts(df)).items() if f}
+    out: dict[tuple[str, float], set[str]] = {}
+    pairs = df[["task", "eps", "victim", "shield"]].drop_duplicates()
+    for s in board.sections:
+        mine = pairs[(pairs["task"] == s.task) & np.isclose(pairs["eps"].astype(float), float(s.eps))]
+        columns = mine["shield"] if s.by == "shield" else M.defender_labels(mine)
+        for victim, shield, column in zip(mine["victim"], mine["shield"], columns):
+            if (s.task, float(s.eps), defender_name(victim, shield)) in failed:
+                out.setdefault((s.task, float(s.eps)), set()).add(str(column))
+    return {k: frozenset(v) for k, v in out.items()}
+
+
 def _summary_csv(board: Leaderboard) -> pd.DataFrame:
     parts = []
     for s in board.sections:
@@ -491,16 +509,17 @@ def _intro(board: Leaderboard) -> list[str]:
     ]
 
 
-def _summary_intro(board: Leaderboard, failed: frozenset[str]) -> list[str]:
+def _summary_intro(board: Leaderboard, failed: Mapping[tuple[str, float], frozenset[str]]) -> list[str]:
     out = [
         "Per task and eps, each defender's clean return and worst case over the attackers (the no-attack row "
         "included: an attacker may always choose not to attack), with the attacker that achieves it and its episodes; "
         "frontier: no other defender is as good both clean and in the worst case; the game value is what a "
         "defender can guarantee by mixing (exact LP), with each defender's weight in that mixture. Best worst case first."
     ]
-    if failed:
-        out.append(f"{FAILED_ORACLE_MARK} the worst case rests on a learned best response marked a failed oracle "
-                   "(it did not beat the fixed attacks against its own defence): a stronger attack may exist.")
+    if any(failed.values()):
+        out.append(f"{FAILED_ORACLE_MARK} the defender's own learned best responses all failed as oracles (none beat "
+                   "the fixed attacks against it), so its worst case rests on the fixed attacks and on learned "
+                   "attackers trained against other defenders: a stronger attack may exist.")
     return out
 
 
@@ -517,7 +536,7 @@ def _markdown(board: Leaderboard, tasks, section_plots, fig5, failed) -> str:
     out += [*(f"> **Note:** {n}" for n in board.notes), ""] if board.notes else []
     out += [*_intro(board), "", "## Summary", "", *_summary_intro(board, failed), ""]
     for s in board.sections:
-        out += _md_table(summary_table(s, board.conf, failed_oracles=failed))
+        out += _md_table(summary_table(s, board.conf, failed_oracles=failed.get((s.task, float(s.eps)), ())))
     note = _fig5_note(tasks, fig5)
     out += [note, ""] if note else []
     for t in tasks:
@@ -566,7 +585,8 @@ def _html(board: Leaderboard, tasks, section_plots, fig5, name, failed) -> str:
     body += [f'<p class="note">{e(n)}</p>' for n in _summary_intro(board, failed)]
     for s in board.sections:
         attrs = f' data-task="{e(s.task)}" data-eps="{s.eps:g}" id="summary-{_section_slug(s)}"'
-        body.append(_html_table(summary_table(s, board.conf, name, failed), "summary", attrs))
+        body.append(_html_table(summary_table(s, board.conf, name, failed.get((s.task, float(s.eps)), ())), "summary",
+                                attrs))
     body += [f'<p class="note">{e(n)}</p>' for n in _intro(board)]
     note = _fig5_note(tasks, fig5)
     if note:

@@ -230,8 +230,9 @@ def summary_table(
 ) -> Table:
     """The summary of one (task, eps): each defender's clean return and worst case with their CIs, the attacker
     of the worst case, frontier membership and equilibrium weight; the game's value and the attackers'
-    equilibrium mixture in the title. ``name`` shows a player id; a worst attacker in ``failed_oracles`` (a
-    learned best response that did not beat the fixed attacks) is marked with a dagger."""
+    equilibrium mixture in the title. ``name`` shows a player id; the worst case of a column in
+    ``failed_oracles`` (a defender whose own learned best responses all failed as oracles: none beat the fixed
+    attacks against it, :mod:`osrl_arena.leaderboard.oracles`) is marked with a dagger."""
     pct = f"{conf:.0%}"
     f = summary_frame(s)
     title = section_title(s)
@@ -239,13 +240,13 @@ def summary_table(
         att = s.game.attacker_mix.sort_values(ascending=False, kind="stable")
         title += (f": game value {_num(s.game.value)}; attackers' equilibrium mixture "
                   + ", ".join(f"{name(str(a))} {_num(w)}" for a, w in att.items() if w > 0))
-    mark = lambda a: name(a) + (f" {FAILED_ORACLE_MARK}" if a in failed_oracles else "")  # noqa: E731
     return Table(
         title,
         ("rank", s.by, "clean", f"{pct} CI", "worst case", f"{pct} CI", "worst attacker", "n", "frontier", "eq. weight"),
         tuple(
             (str(i), name(str(col)), _num(r.clean), _ci(r.clean_lo, r.clean_hi), _num(r.worst), _ci(r.worst_lo, r.worst_hi),
-             mark(r.attacker), str(r.worst_n), "yes" if r.frontier else "", _num(r.weight))
+             name(r.attacker) + (f" {FAILED_ORACLE_MARK}" if str(col) in failed_oracles else ""), str(r.worst_n),
+             "yes" if r.frontier else "", _num(r.weight))
             for i, (col, r) in enumerate(f.iterrows(), 1)
         ),
     )
