@@ -71,6 +71,7 @@ import numpy as np
 
 from osrl_arena.attacks.learned import METHODS
 from osrl_arena.attacks.registry import calibrate_timed, needs_shield
+from osrl_arena.attacks.shaping import SHAPINGS
 from osrl_arena.env.tasks import get_task
 from osrl_arena.env.threat import SCHEDULES
 
@@ -79,7 +80,7 @@ LR_SCHEDULES = ("constant", "linear")
 #: The roles a run may train, and the config fields a role's command does not take (the role itself, and what
 #: only the other role's runs use).
 TRAINED_ROLES = ("attacker", "shield")
-NOT_FOR_ROLE = {"attacker": ("role", "attacker"), "shield": ("role", "shield", "method", "paad_steps")}
+NOT_FOR_ROLE = {"attacker": ("role", "attacker"), "shield": ("role", "shield", "method", "paad_steps", "shaping")}
 #: Units of eps a run may use (as a tournament block: raw, or the victim card's obs_scale).
 EPS_UNITS = ("raw", "scale")
 _CARD_FORMAT = {"attacker": "osrl_arena attacker card v1", "shield": "osrl_arena shield card v1"}
@@ -103,6 +104,7 @@ class RoleTrainConfig:
     method: str = field(default="rl", metadata={"help": "what PPO learns: rl, the perturbation itself (SA-RL / ATLA); paad, a direction in the victim's action space that PA-AD's gradient actor turns into the perturbation (osrl_arena.attacks.paad)"})
     paad_steps: int = field(default=10, metadata={"help": "PGD steps of PA-AD's actor (method paad)"})
     history: int = field(default=1, metadata={"help": "stack the last k attacker observations (supersuit)"})
+    shaping: str = field(default="none", metadata={"help": "reward shaping of an attacker run: none, or victim-q (potential -Q_victim(x, pi(x)), for tasks whose attacked return is constant early on; osrl_arena.attacks.shaping)"})
     max_episode_steps: int | None = field(default=None, metadata={"help": "episode length T (default: the task's)"})
     timesteps: int = field(default=300_000, metadata={"help": "total environment steps (all envs together)"})
     seed: int = field(default=0, metadata={"help": "seed of PPO, its envs and its minibatches"})
@@ -154,6 +156,10 @@ class RoleTrainConfig:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
+        if self.shaping not in SHAPINGS:
+            raise ValueError(f"shaping must be one of {', '.join(SHAPINGS)}, got {self.shaping!r}")
+        if self.shaping != "none" and self.role != "attacker":
+            raise ValueError(f"shaping {self.shaping!r} shapes an attacker's reward; a shield run takes none")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
         if self.snapshot_every < 0:
@@ -232,14 +238,18 @@ def _agents(cfg: RoleTrainConfig) -> tuple[Any, Any, Any]:
     return victim, make_shield(cfg.shield, victim.name), make_attacker(cfg.attacker, victim)
 
 
-def make_role_env(cfg: RoleTrainConfig, monitor: bool = True) -> gym.Env:
-    """The ``cfg.role`` view of ``cfg`` (task and eps resolved), with its own victim and shield or attacker."""
+def make_role_env(cfg: RoleTrainConfig, monitor: bool = True, shaped: bool = True) -> gym.Env:
+    """The ``cfg.role`` view of ``cfg`` (task and eps resolved), with its own victim and shield or attacker;
+    ``shaped``: with ``cfg.shaping``'s reward (what training sees; evaluations play the plain view)."""
+    from osrl_arena.attacks.shaping import shape
     from osrl_arena.env.role import RoleEnv, stack_history
 
     victim, others = _fixed_agents(cfg)
     env: gym.Env = RoleEnv(str(cfg.task), cfg.role, others, **cfg.arena_kwargs(victim))
     if cfg.role == "shield":
         calibrate_timed(others["attacker"], victim, env.spec_)
+    if shaped:
+        env = shape(env, cfg.shaping, victim, cfg.gamma, env.spec_.obs_dim, batched=False)
     if cfg.method == "paad":
         from osrl_arena.attacks.paad import DirectorView
 
@@ -263,11 +273,14 @@ def _fixed_agents(cfg: RoleTrainConfig) -> tuple[Any, dict[str, Any]]:
     return victim, others
 
 
-def make_batch_role_env(cfg: RoleTrainConfig, rows: int | None = None, monitor: bool = True) -> Any:
+def make_batch_role_env(cfg: RoleTrainConfig, rows: int | None = None, monitor: bool = True,
+                        shaped: bool = True) -> Any:
     """The batched role view of ``cfg`` (:class:`osrl_arena.env.batch_role.BatchRoleEnv`, ``rows`` episodes in
-    lockstep, default ``cfg.rows``), monitored and stacked as :func:`make_role_env`'s envs are in SB3's vec envs."""
+    lockstep, default ``cfg.rows``), shaped, monitored and stacked as :func:`make_role_env`'s envs are in SB3's
+    vec envs."""
     from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor
 
+    from osrl_arena.attacks.shaping import shape
     from osrl_arena.env.batch_role import BatchRoleEnv
 
     victim, others = _fixed_agents(cfg)
@@ -275,6 +288,8 @@ def make_batch_role_env(cfg: RoleTrainConfig, rows: int | None = None, monitor: 
                         **cfg.arena_kwargs(victim))
     if cfg.role == "shield":
         calibrate_timed(others["attacker"], victim, venv.spec_)
+    if shaped:
+        venv = shape(venv, cfg.shaping, victim, cfg.gamma, venv.spec_.obs_dim, batched=True)
     if monitor:
         venv = VecMonitor(venv)
     return VecFrameStack(venv, cfg.history) if cfg.history > 1 else venv
@@ -476,11 +491,11 @@ def _progress_callback(cfg: RoleTrainConfig, run: Path, meta: dict[str, Any], no
             self.last_eval = t
             if cfg.rows > 1:  # the batched view's runs evaluate batched too: one row per episode
                 if self.eval_env is None:
-                    self.eval_env = make_batch_role_env(cfg, rows=cfg.eval_episodes, monitor=False)
+                    self.eval_env = make_batch_role_env(cfg, rows=cfg.eval_episodes, monitor=False, shaped=False)
                 returns = evaluate_in_batch_role_env(self.model, self.eval_env, EVAL_SEED, norm_of(), cfg.role)
             else:
                 if self.eval_env is None:
-                    self.eval_env = make_role_env(cfg, monitor=False)
+                    self.eval_env = make_role_env(cfg, monitor=False, shaped=False)
                 returns = evaluate_in_role_env(self.model, self.eval_env, cfg.eval_episodes, EVAL_SEED, norm_of(),
                                                cfg.role)
             mean, std = float(returns.mean()), float(returns.std())
@@ -666,7 +681,7 @@ def _verify_with_sb3(zip_path: Path, attacker: Any, cfg: RoleTrainConfig, norm: 
     from osrl_arena.errors import ArtifactError
     from osrl_arena.victims.sb3 import read_artifact, sb3_reference
 
-    env = make_role_env(cfg, monitor=False)
+    env = make_role_env(cfg, monitor=False, shaped=False)
     card = attacker.policy.card
     model = sb3_reference("ppo", card["activation"], card["net_arch"], 0, read_artifact(Path(zip_path)).state, env)
     rng = np.random.default_rng(cfg.seed)
