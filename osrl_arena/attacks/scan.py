@@ -30,8 +30,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from osrl_arena.attacks.training import (RoleTrainConfig, load_run_model, resolve_config, run_models, ship_role,
-                                         train_role, victim_returns)
+from osrl_arena.attacks.training import (FREE_FIELDS, RoleTrainConfig, load_run_model, resolve_config, run_models,
+                                         ship_role, train_role, victim_returns)
 
 #: Seeds of the selection episodes: SELECT_SEED + i.
 SELECT_SEED = 20_000
@@ -96,9 +96,8 @@ def _check_same_scan(run: Path, base: RoleTrainConfig, grid: ScanGrid) -> None:
         saved = json.loads(path.read_text())
         saved["grid"] = {k: list(v) for k, v in saved["grid"].items()}
         want = json.loads(json.dumps(mine))
-        free = ("timesteps", "checkpoint_every", "eval_every", "eval_episodes", "vec_env", "torch_threads")
         diff = sorted(k for k in set(saved["base"]) | set(want["base"])
-                      if k not in free and saved["base"].get(k) != want["base"].get(k))
+                      if k not in FREE_FIELDS and saved["base"].get(k) != want["base"].get(k))
         diff += ["grid"] if saved["grid"] != want["grid"] else []
         if diff:
             raise ValueError(f"{run} holds a scan with other settings ({', '.join(diff)}); use a new --run folder")

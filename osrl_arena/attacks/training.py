@@ -201,7 +201,7 @@ class RoleTrainConfig:
 
 
 # A run may be extended or checkpointed, evaluated and parallelised differently; anything else is another run.
-_FREE_FIELDS = ("timesteps", "checkpoint_every", "eval_every", "eval_episodes", "vec_env", "torch_threads",
+FREE_FIELDS = ("timesteps", "checkpoint_every", "eval_every", "eval_episodes", "vec_env", "torch_threads",
                 "snapshot_every")
 
 
@@ -581,7 +581,7 @@ def _check_same_run(run: Path, cfg: RoleTrainConfig) -> None:
     saved = {f.name: f.default for f in dataclasses.fields(cfg) if f.default is not dataclasses.MISSING}
     saved.update(json.loads(cfg_file.read_text()))
     mine = asdict(cfg)
-    diff = sorted(k for k in set(saved) | set(mine) if k not in _FREE_FIELDS and saved.get(k) != mine.get(k))
+    diff = sorted(k for k in set(saved) | set(mine) if k not in FREE_FIELDS and saved.get(k) != mine.get(k))
     if diff:
         shown = ", ".join(f"{k}: {saved.get(k)!r} -> {mine.get(k)!r}" for k in diff)
         raise ValueError(f"{run} holds a run with another config ({shown}); use a new --run folder or delete it")
