@@ -127,9 +127,13 @@ def _stats(returns: np.ndarray) -> dict[str, Any]:
 def _evaluate_one(config: dict[str, Any], name: str, which: str, steps: int, model_zip: str,
                   norm: dict[str, Any] | None, episodes: int) -> dict[str, Any]:
     """One snapshot's row of the scan record (top-level with plain arguments: it runs in a worker process)."""
+    import torch
+
     from osrl_arena.attacks.training import _agents
 
     cfg = RoleTrainConfig(**config)
+    # A worker's own threads, as the tournament's (two workers with two threads each on two cores spin, ~10x slower).
+    torch.set_num_threads(cfg.torch_threads)
     victim, shield, _ = _agents(cfg)
     row: dict[str, Any] = {"candidate": name, "which": which, "timesteps": steps}
     with tempfile.TemporaryDirectory() as tmp:
