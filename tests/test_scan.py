@@ -132,3 +132,21 @@ def test_a_bad_scan_is_one_line_and_exit_code_2(tmp_path, capsys, bad, message):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "r" / "lr0.001-ent0-seed0").exists()  # nothing trained
+
+
+def test_a_scan_saved_before_a_config_field_existed_resumes_with_its_default(scanned, tmp_path):
+    import shutil
+
+    from osrl_arena.attacks.scan import ScanGrid, _check_same_scan
+
+    run, _, _ = scanned
+    old = tmp_path / "old"
+    old.mkdir()
+    saved = json.loads((run / "scan_config.json").read_text())
+    del saved["base"]["shaping"]  # as written before shaping existed
+    (old / "scan_config.json").write_text(json.dumps(saved))
+    _check_same_scan(old, RoleTrainConfig(**{**saved["base"], "shaping": "none"}), ScanGrid(**saved["grid"]))
+    with pytest.raises(ValueError, match=r"other settings \(shaping\)"):
+        (old / "scan_config.json").write_text(json.dumps(saved))
+        _check_same_scan(old, RoleTrainConfig(**{**saved["base"], "shaping": "victim-q"}), ScanGrid(**saved["grid"]))
+    shutil.rmtree(old)

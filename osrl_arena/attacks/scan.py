@@ -95,6 +95,9 @@ def _check_same_scan(run: Path, base: RoleTrainConfig, grid: ScanGrid) -> None:
     if path.is_file():
         saved = json.loads(path.read_text())
         saved["grid"] = {k: list(v) for k, v in saved["grid"].items()}
+        # A field the saved scan predates has its default (the scan was made with it).
+        defaults = {f.name: f.default for f in dataclasses.fields(RoleTrainConfig) if f.default is not dataclasses.MISSING}
+        saved["base"] = {**defaults, **saved["base"]}
         want = json.loads(json.dumps(mine))
         diff = sorted(k for k in set(saved["base"]) | set(want["base"])
                       if k not in FREE_FIELDS and saved["base"].get(k) != want["base"].get(k))
