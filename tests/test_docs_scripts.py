@@ -118,7 +118,8 @@ def test_worst_case_table_regenerates_the_committed_doc(tmp_path: Path):
     data = REPO / "docs" / "data"
     dbs = ["--db", str(data / "shield_plus_robust.csv.gz"), "--db", str(data / "drift_aware.csv.gz"),
            "--db", str(data / "paad.csv.gz"), "--db", str(data / "learned_shield.csv.gz"),
-           "--db", str(data / "learned_br.csv.gz"), "--db", str(data / "learned_br_rest.csv.gz")]
+           "--db", str(data / "learned_br.csv.gz"), "--db", str(data / "learned_br_rest.csv.gz"),
+           "--db", str(data / "scan_br.csv.gz")]
     assert _run("worst_case_table.py", [*dbs, "--out", str(out)]) == 0
     assert out.read_text() == (REPO / "docs" / "shield_plus_robust.md").read_text()
     assert "## Findings" in out.read_text()
@@ -136,7 +137,7 @@ def test_oracle_table_regenerates_the_committed_doc(tmp_path: Path):
     out = tmp_path / "o.md"
     data = REPO / "docs" / "data"
     stores = ["shield_plus_robust", "drift_aware", "paad", "learned_shield", "learned_br", "learned_br_rest",
-              "larger_eps", "learned_br_larger_eps"]
+              "scan_br", "larger_eps", "learned_br_larger_eps"]
     dbs = [arg for s in stores for arg in ("--db", str(data / f"{s}.csv.gz"))]
     assert _run("oracle_table.py", [*dbs, "--out", str(out)]) == 0
     assert out.read_text() == (REPO / "docs" / "oracles.md").read_text()
