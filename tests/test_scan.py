@@ -52,8 +52,10 @@ def test_every_snapshot_of_every_candidate_is_judged_and_the_lowest_is_selected(
     for name in names:  # each candidate is an ordinary run, with the scan's settings
         cfg = json.loads((run / name / "config.json").read_text())
         assert cfg["clip_range"] == 0.4 and cfg["lr_schedule"] == "linear" and cfg["learning_rate"] == float(name[2:7])
-    means = [r["deterministic"]["mean"] for r in record["results"]]
-    assert record["selected"] == record["results"][int(np.argmin(means))]
+    scores = [(r[m]["mean"], k, i) for i, r in enumerate(record["results"])
+              for k, m in enumerate(("deterministic", "sampled"))]
+    _, k, i = min(scores)  # the lowest over snapshots and modes; ties: the mean, then the earlier snapshot
+    assert record["selected"] == {**record["results"][i], "mode": ("deterministic", "sampled")[k]}
     assert all(r["deterministic"]["std"] >= 0 and np.isfinite(r["sampled"]["mean"]) for r in record["results"])
     assert f"selected {record['selected']['candidate']} {record['selected']['which']}" in out
 
@@ -67,7 +69,38 @@ def test_the_shipped_attacker_is_the_selected_snapshot_with_the_scan_on_its_card
     assert card["source"] == str(run / chosen["candidate"] / "snapshots" / f"{chosen['which']}.zip")
     assert card["scan"] == record and "Selected from a scan of 4 snapshots of 2 candidates" in card["notes"]
     attacker = make_attacker(f"learned:{card_path.with_suffix('.zip')}", load_victim(VICTIM))
-    assert attacker.noise_std is None  # a shipped attacker acts on the mean
+    sampled = chosen["mode"] == "sampled"
+    assert card["act"] == ("sample" if sampled else "mean")  # it plays as it was judged
+    assert (attacker.noise_std is not None) == sampled
+
+
+def test_an_attacker_shipped_to_sample_samples_seeded_per_row(scanned, tmp_path):
+    import shutil
+
+    from osrl_arena.attacks.training import victim_returns, resolve_config
+    from osrl_arena.shields import make_shield
+
+    _, card_path, _ = scanned
+    victim = load_victim(VICTIM)
+    plays = {}
+    for act in ("mean", "sample"):
+        card = json.loads(card_path.read_text())
+        card["act"] = act
+        (tmp_path / act).mkdir()
+        shutil.copy(card_path.with_suffix(".zip"), tmp_path / act / "br.zip")
+        (tmp_path / act / "br.json").write_text(json.dumps(card))
+        attacker = make_attacker(f"learned:{tmp_path / act / 'br.zip'}", victim)
+        assert (attacker.noise_std is not None) == (act == "sample")
+        cfg = resolve_config(RoleTrainConfig(**card["hyperparameters"]))
+        plays[act] = [victim_returns(make_attacker(f"learned:{tmp_path / act / 'br.zip'}", victim), victim,
+                                     make_shield("passthrough", victim.name), cfg, 4, seed=7) for _ in range(2)]
+    assert np.array_equal(*plays["sample"]) and np.array_equal(*plays["mean"])  # same seeds, same episodes
+    card["act"] = "argmax"
+    (tmp_path / "sample" / "br.json").write_text(json.dumps(card))
+    from osrl_arena.errors import ArtifactError
+
+    with pytest.raises(ArtifactError, match="act must be one of mean, sample"):
+        make_attacker(f"learned:{tmp_path / 'sample' / 'br.zip'}", victim)
 
 
 def test_rerunning_the_scan_resumes_without_training_again(scanned, tmp_path):

@@ -5,7 +5,10 @@ The policy maps attacker observations ``[x_t (N), t/T, budget left, allowed]`` (
 never unpickles: ``policy.pth`` goes through ``torch.load(weights_only=True)`` and the network is rebuilt
 from the zip's plain JSON fields (and a card ``STEM.json`` next to the zip, if any). Any algorithm that
 loader supports works (PPO, A2C, SAC, TD3, DDPG); the action is the deterministic one (SB3's
-``predict(obs, deterministic=True)``: the Gaussian mean for PPO/A2C).
+``predict(obs, deterministic=True)``: the Gaussian mean for PPO/A2C), unless the card says ``act: sample``
+(a PPO policy selected sampling by a best-response scan, :mod:`osrl_arena.attacks.scan`): then it samples
+from the Gaussian (its ``log_std``), each row from its own generator seeded by ``reset``, so the same seeds
+give the same episodes.
 
 As every attacker here, its output is zero where the schedule does not allow attacking and keeps
 ``x + eps * a`` inside the eps-ball and the bounds (:func:`osrl_arena.attacks.common.finalize`).
@@ -41,6 +44,8 @@ from osrl_arena.errors import ArtifactError, ConfigError
 
 #: What a learned attacker's policy outputs (the card's ``method``): the perturbation, or PA-AD's direction.
 METHODS = ("rl", "paad")
+#: How it acts (the card's ``act``, default ``mean``): on the Gaussian policy's mean, or sampling from it.
+ACTS = ("mean", "sample")
 
 
 def load_policy(path: str | os.PathLike[str], trust: bool = False, algo: str | None = None) -> tuple[Any, int, str]:
@@ -74,7 +79,25 @@ def load_learned(path: str | os.PathLike[str], victim: Any = None, trust: bool =
             raise ConfigError(f"{policy.path} is a PA-AD director, white-box on the victim: make_attacker('learned:{path}', victim)")
         steps = policy.card.get("paad_steps", 10)
         return PAAD(victim, director=policy, history=history, steps=steps)
-    return LearnedAttacker(policy, history)
+    attacker = LearnedAttacker(policy, history)
+    act = policy.card.get("act", "mean")
+    if act not in ACTS:
+        raise ArtifactError(f"{policy.path}: the card's act must be one of {', '.join(ACTS)}, got {act!r}")
+    if act == "sample":
+        attacker.noise_std = policy_std(policy.path)
+    return attacker
+
+
+def policy_std(path: str | os.PathLike[str]) -> np.ndarray:
+    """The per-dimension std of a Gaussian PPO policy's zip (``exp(log_std)`` of its tensors; nothing unpickled)."""
+    from pathlib import Path
+
+    from osrl_arena.victims.sb3 import read_artifact
+
+    log_std = read_artifact(Path(path)).state.get("log_std")
+    if log_std is None:
+        raise ArtifactError(f"{path} holds no log_std: it is not a Gaussian PPO policy, so it cannot act by sampling")
+    return np.exp(log_std.detach().cpu().numpy().astype(np.float64))
 
 
 class LearnedAttacker(PolicyAgent):

@@ -6,11 +6,13 @@ episodes. :func:`train_scan` trains the grid ``learning_rates x ent_coefs x seed
 :class:`~osrl_arena.attacks.training.RoleTrainConfig` (each candidate an ordinary resumable run folder,
 ``RUN/lr{LR}-ent{ENT}-seed{S}/``, candidates in parallel worker processes), saving a snapshot of the policy every
 ``snapshot_every`` steps. :func:`evaluate_scan` plays every snapshot of every candidate against the run's victim
-and shield over ``episodes`` seeded episodes twice: acting on the policy's mean (what ships: a learned attacker
-acts deterministically) and sampling from its Gaussian (a policy far from converged scores very differently
-the two ways). The selection rule: the snapshot with the lowest mean victim return acting on its mean (ties:
-the earlier candidate and step). ``RUN/scan.json`` records the grid, every candidate's every result and the
-selection; :func:`ship_scan` ships the selected snapshot with that record on its card (``scan``).
+and shield over ``episodes`` seeded episodes twice: acting on the policy's mean and sampling from its Gaussian
+(a policy far from converged scores very differently the two ways: on Walker2d a best response's mean left the
+victim above its clean return where its samples took it to a tenth). The selection rule: the snapshot and mode
+with the lowest mean victim return (ties: acting on the mean, then the earlier candidate and step).
+``RUN/scan.json`` records the grid, every candidate's every result and the selection; :func:`ship_scan` ships
+the selected snapshot with that record on its card (``scan``), and ``act: sample`` there when it was selected
+sampling, so that it plays as it was judged (each row from its own seeded generator).
 
 The evaluation seeds (``SELECT_SEED + i``) are apart from the training's periodic evaluation (10,000 + i) and
 the card's (0 .. n-1), so the card's figures are not the ones the snapshot was selected on.
@@ -38,9 +40,11 @@ SELECT_SEED = 20_000
 SCAN_FORMAT = "osrl_arena attacker scan v1"
 #: Workers start from a fresh interpreter (as the tournament's do), never a fork of one holding torch's threads.
 _CONTEXT = mp.get_context("forkserver")
-RULE = ("the snapshot (any candidate, any step) with the lowest mean victim return over the selection episodes, "
-        "the policy acting on its mean (as a shipped attacker acts); ties: the earlier candidate, then the earlier "
-        "step")
+RULE = ("the snapshot (any candidate, any step) and mode (acting on the policy's mean, or sampling from it) with "
+        "the lowest mean victim return over the selection episodes; ties: acting on the mean, then the earlier "
+        "candidate, then the earlier step")
+#: A scan record's modes, in the order ties are broken, and what each ships as (the card's ``act``).
+MODES = {"deterministic": "mean", "sampled": "sample"}
 
 
 @dataclass(frozen=True)
@@ -174,11 +178,12 @@ def evaluate_scan(base: RoleTrainConfig, grid: ScanGrid, run: str | os.PathLike[
         with ProcessPoolExecutor(max_workers=workers, mp_context=_CONTEXT) as pool:
             futures = [pool.submit(_evaluate_one, *job) for job in jobs]
             results = [logged(f.result()) for f in futures]
-    best = min(range(len(results)), key=lambda i: (results[i]["deterministic"]["mean"], i))
+    best, mode = min(((i, m) for i in range(len(results)) for m in MODES),
+                     key=lambda im: (results[im[0]][im[1]]["mean"], list(MODES).index(im[1]), im[0]))
     record = {"format": SCAN_FORMAT, "grid": {k: list(v) for k, v in asdict(grid).items()},
               "base": {k: v for k, v in asdict(base).items() if k not in ("learning_rate", "ent_coef", "seed")},
               "episodes": episodes, "seeds": [SELECT_SEED, SELECT_SEED + episodes - 1], "rule": RULE,
-              "results": results, "selected": results[best]}
+              "results": results, "selected": {**results[best], "mode": mode}}
     tmp_path = run / ".scan.json.tmp"
     tmp_path.write_text(json.dumps(record, indent=1, allow_nan=False) + "\n")
     os.replace(tmp_path, run / "scan.json")
@@ -197,7 +202,8 @@ def ship_scan(run: str | os.PathLike[str], name: str, **ship_kwargs: Any) -> Pat
     if record.get("format") != SCAN_FORMAT:
         raise ValueError(f"{path} is not a scan record ({SCAN_FORMAT!r}), got format {record.get('format')!r}")
     chosen = record["selected"]
-    card_path = ship_role(run / chosen["candidate"], name, which=chosen["which"], **ship_kwargs)
+    act = MODES[chosen.get("mode", "deterministic")]  # records from before modes were selected: the mean
+    card_path = ship_role(run / chosen["candidate"], name, which=chosen["which"], act=act, **ship_kwargs)
     card = json.loads(card_path.read_text())
     card["scan"] = record
     card["notes"] = (card.get("notes") or "") + (" " if card.get("notes") else "") + (

@@ -69,7 +69,7 @@ from typing import Any, Callable, Mapping
 import gymnasium as gym
 import numpy as np
 
-from osrl_arena.attacks.learned import METHODS
+from osrl_arena.attacks.learned import ACTS, METHODS
 from osrl_arena.attacks.registry import calibrate_timed, needs_shield
 from osrl_arena.attacks.shaping import SHAPINGS
 from osrl_arena.env.tasks import get_task
@@ -808,10 +808,9 @@ def load_run_model(cfg: RoleTrainConfig, model_zip: str | os.PathLike[str], norm
     victim, _, _ = _agents(cfg)
     agent = make_attacker(f"learned:{zip_path}", victim)
     if sampled:
-        log_std = original.state.get("log_std")
-        if log_std is None:
-            raise ValueError(f"{model_zip} holds no log_std: it is not a Gaussian PPO policy, so it cannot be sampled")
-        agent.noise_std = np.exp(log_std.detach().cpu().numpy().astype(np.float64))
+        from osrl_arena.attacks.learned import policy_std
+
+        agent.noise_std = policy_std(zip_path)
     return agent
 
 
@@ -825,6 +824,7 @@ def ship_role(
     overwrite: bool = False,
     notes: str = "",
     verify_with_sb3: bool = True,
+    act: str = "mean",
 ) -> Path:
     """Ship a run's attacker or shield as ``POLICIES/NAME.zip`` (slimmed SB3 zip) plus its card ``NAME.json``.
 
@@ -844,6 +844,8 @@ def ship_role(
         overwrite: replace a policy of the same name.
         notes: free text for the card.
         verify_with_sb3: check the rebuilt policy acts as SB3's own PPO policy holding the same weights.
+        act: an attacker's ``act`` on its card: ``mean`` (act on the policy's mean) or ``sample`` (sample from its
+            Gaussian, each row from its own seeded generator: :data:`osrl_arena.attacks.learned.ACTS`).
 
     Returns:
         the path of the card.
@@ -877,6 +879,10 @@ def ship_role(
     art = sb3.read_artifact(zip_out, slim)
     spaces = sb3.artifact_spaces(art)
     card = _card_core(cfg, name, spaces, norm)
+    if cfg.role == "attacker":
+        if act not in ACTS:
+            raise ValueError(f"act must be one of {', '.join(ACTS)}, got {act!r}")
+        card["act"] = act
     built = sb3.build_policy(art, card, None, None)
     # What the policy was trained against: an attacker's shield, a shield's attacker (with its files' hashes).
     against = (

@@ -154,9 +154,9 @@ def run_scan(args: argparse.Namespace) -> int:
     train_scan(base, grid, args.run_dir, workers=args.workers)
     record = evaluate_scan(base, grid, args.run_dir, episodes=args.select_episodes, workers=args.workers)
     best = record["selected"]
-    print(f"selected {best['candidate']} {best['which']} ({best['timesteps']} steps): victim return "
-          f"{best['deterministic']['mean']:.1f} over {record['episodes']} episodes acting on the mean "
-          f"({best['sampled']['mean']:.1f} sampling); {Path(args.run_dir) / 'scan.json'}")
+    print(f"selected {best['candidate']} {best['which']} ({best['timesteps']} steps, {best['mode']}): victim return "
+          f"{best['deterministic']['mean']:.1f} over {record['episodes']} episodes acting on the mean, "
+          f"{best['sampled']['mean']:.1f} sampling; {Path(args.run_dir) / 'scan.json'}")
     if not args.ship:
         return 0
     card_path = ship_scan(args.run_dir, args.ship, episodes=args.ship_episodes, policies=args.policies,
