@@ -38,6 +38,13 @@ def _fmt(v: float) -> str:
     return f"{v:.1f}" if abs(v) < 100 else f"{v:.0f}"
 
 
+def _verdict(r) -> str:
+    if not r.failed:
+        return "beats it"
+    return "**failed oracle**" + (" (noise: not below uniform on its card)" if r.beats_uniform is False
+                                  and r.own < r.fixed_mean else "")
+
+
 def shipped_attackers(folder: Path) -> dict[str, dict]:
     """The attacker cards in ``folder`` that name the defence they were trained against, by name."""
     out = {}
@@ -62,10 +69,12 @@ def render(df: pd.DataFrame, sources: list[str], cards: dict[str, dict]) -> str:
            f"{', '.join(sorted(df['tournament'].unique()))} and the attacker cards in `policies/`.", "",
            "A learned attacker is judged where a store plays it against its own defence (its card's victim and "
            "shield) at its card's eps, beside the fixed attacks: *failed* where its mean return there is not "
-           "strictly below the strongest fixed attack's (a tie fails). Means over the section's episodes, "
+           "strictly below the strongest fixed attack's (a tie fails), or where its card's own evaluation has it no "
+           "better than uniform noise over the card's episodes (*noise*). Means over the section's episodes, "
            "[95% bootstrap CI of the mean].", "",
-           f"**{int(failed.sum())} of {len(failed)}** judged attackers are failed oracles (one no better than "
-           "uniform noise counts as failed: `uniform` is one of the fixed attacks). "
+           f"**{int(failed.sum())} of {len(failed)}** judged attackers are failed oracles, "
+           f"{int((v.groupby('name')['beats_uniform'].apply(lambda b: (b == False).any())).sum())} of them no better "  # noqa: E712
+           "than uniform noise on their cards. "
            f"{len(set(cards) - set(failed.index))} of the {len(cards)} shipped "
            "attacker cards are not judged by these stores (listed at the end).", "",
            "| attacker | task | eps | steps | own defence | own return | strongest fixed attack | its return | verdict |",
@@ -74,7 +83,7 @@ def render(df: pd.DataFrame, sources: list[str], cards: dict[str, dict]) -> str:
         steps = f"{int(r.timesteps):,}" if pd.notna(r.timesteps) else "—"
         out.append(f"| {r.name} | {r.task} | {r.eps:g} | {steps} | {r.defender} | {_fmt(r.own)} [{_fmt(r.own_lo)}, "
                    f"{_fmt(r.own_hi)}] | {r.fixed} | {_fmt(r.fixed_mean)} [{_fmt(r.fixed_lo)}, {_fmt(r.fixed_hi)}] | "
-                   f"{'**failed oracle**' if r.failed else 'beats it'} |")
+                   f"{_verdict(r)} |")
     missing = sorted(set(cards) - set(failed.index))
     out += ["", "Shipped attacker cards not judged here (no store plays them against their own defence at their eps "
             "beside a fixed attack): " + (", ".join(f"`{m}`" for m in missing) if missing else "none") + ".", ""]

@@ -120,3 +120,16 @@ def test_the_report_marks_the_columns_whose_own_best_responses_all_failed(tmp_pa
     t = summary_table(board.sections[0], failed_oracles=failed_columns(df, board)[("Hopper-v5", 0.1)])
     marked = {row[1]: row[6].endswith("\u2020") for row in t.rows}
     assert marked == {"passthrough": True, "osrl-drift": False}
+
+
+def test_a_best_response_its_card_has_no_better_than_noise_is_a_failed_oracle(tmp_path):
+    ids = _cards(tmp_path)
+    card_path = tmp_path / "br-good.json"
+    card = json.loads(card_path.read_text())
+    card["evaluation"] = {"beats_uniform": False}  # below rs in the rows, yet not below uniform on its card
+    card_path.write_text(json.dumps(card))
+    good = oracle_verdicts(_rows(ids)).set_index("attacker").loc[ids["good"]]
+    assert good.own < good.fixed_mean and good.beats_uniform is False and bool(good.failed)
+    card["evaluation"] = {"beats_uniform": True}
+    card_path.write_text(json.dumps(card))
+    assert not bool(oracle_verdicts(_rows(ids)).set_index("attacker").loc[ids["good"], "failed"])

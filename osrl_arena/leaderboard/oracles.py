@@ -5,7 +5,9 @@ worst case is only as strong as the attackers behind it, so the field counts a l
 better than the strongest fixed attack against its own defence as a *failed oracle*, not as the defence's success
 (ATLA, PA-AD: their optimal attacks sit at or below their heuristic ones). :func:`oracle_verdicts` reads that off
 the rows: per (task, eps) and learned attacker with a card, its mean return against its own defence beside the
-strongest fixed (not learned) attack's against the same defence; failed when it is not strictly lower.
+strongest fixed (not learned) attack's against the same defence; failed when it is not strictly lower, or when
+its card's own evaluation has it no better than uniform noise on the same episodes (``beats_uniform``: the
+stores do not always play ``uniform`` against every defence).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from osrl_arena.leaderboard.paper_table import mean_ci
 
 #: The columns of :func:`oracle_verdicts`.
 COLUMNS = ("task", "eps", "eps_unit", "attacker", "defender", "timesteps", "own", "own_lo", "own_hi", "own_n",
-           "fixed", "fixed_mean", "fixed_lo", "fixed_hi", "failed")
+           "fixed", "fixed_mean", "fixed_lo", "fixed_hi", "beats_uniform", "failed")
 
 
 def is_learned(attacker: str) -> bool:
@@ -56,9 +58,11 @@ def _shield_matches(card_shield: str, shield: str, shield_id: str) -> bool:
 def oracle_verdicts(df: pd.DataFrame) -> pd.DataFrame:
     """One row per (task, eps, learned attacker) whose card names a defence that the rows play at the card's
     eps: ``own`` (mean return against that defence, with its 95% bootstrap CI and episodes), ``fixed`` (the fixed
-    attacker with the lowest mean against the same defence, by card name) with its mean and CI, and ``failed``:
-    True when the learned attacker's mean is not strictly below the fixed attack's. Attackers without a card, or
-    whose defence or fixed attacks the rows lack, get no row."""
+    attacker with the lowest mean against the same defence, by card name) with its mean and CI, ``beats_uniform``
+    (the card's evaluation: below uniform noise on the card's episodes; None where the card does not say), and
+    ``failed``: True when the learned attacker's mean is not strictly below the fixed attack's, or the card has it
+    no better than uniform noise. Attackers without a card, or whose defence or fixed attacks the rows lack, get
+    no row."""
     out = []
     shield_ids = df["shield_id"] if "shield_id" in df.columns else df["shield"]
     df = df.assign(_shield_id=shield_ids.astype(str))
@@ -82,9 +86,12 @@ def oracle_verdicts(df: pd.DataFrame) -> pd.DataFrame:
                 continue
             strongest = min(fixed, key=lambda a: (float(np.mean(fixed[a])), a))
             own, ref = by_attacker[attacker], fixed[strongest]
+            noise = (card.get("evaluation") or {}).get("beats_uniform")
+            noise = None if noise is None else bool(noise)
+            failed = bool(np.mean(own) >= np.mean(ref)) or noise is False
             out.append((task, float(eps), unit, attacker, defender_name(mine["victim"].iloc[0], mine["shield"].iloc[0]),
                         card.get("timesteps"), float(np.mean(own)), *mean_ci(own), len(own), short_name(strongest),
-                        float(np.mean(ref)), *mean_ci(ref), bool(np.mean(own) >= np.mean(ref))))
+                        float(np.mean(ref)), *mean_ci(ref), noise, failed))
     return pd.DataFrame(out, columns=list(COLUMNS))
 
 
