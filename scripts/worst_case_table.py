@@ -120,7 +120,7 @@ def task_section(df: pd.DataFrame, verdicts: pd.DataFrame | None = None
                   "every worst case is over the fixed attacks.", ""]
     else:
         lines += [f"Own best responses as oracles: {int((~verdicts['failed']).sum())} of {len(verdicts)} beat the "
-                  "strongest fixed attack against their own defence"
+                  "strongest fixed attack against their own defence (and uniform noise on their cards)"
                   + ("; failed: " + "; ".join(f"{short_name(r.attacker)} ({_fmt(r.own)} against {r.defender}, "
                                                f"{r.fixed} {_fmt(r.fixed_mean)})"
                                                for r in verdicts[verdicts["failed"]].itertuples())

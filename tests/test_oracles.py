@@ -100,7 +100,7 @@ def test_worst_case_table_marks_the_rows_resting_on_a_failed_oracle(tmp_path, fa
     assert shielded.endswith("| beats: 20.0 < 30.0 (rs) |") and "(mix(" in shielded and "\u2020" not in shielded
     if failed:
         assert bare.endswith("| failed: 70.0 \u2265 60.0 (uniform) |") and ") \u2020 |" in bare
-        assert "1 of 2 beat the strongest fixed attack" in text and "br-weak (70.0 against vic-hopper, uniform 60.0)" in text
+        assert "1 of 2 beat the strongest fixed attack against their own defence (and uniform" in text and "br-weak (70.0 against vic-hopper, uniform 60.0)" in text
         assert "Worst cases resting on failed oracles: vic-hopper." in text
     else:
         assert bare.endswith("| beats: 50.0 < 60.0 (uniform) |") and "\u2020" not in bare
