@@ -518,7 +518,7 @@ def _summary_intro(board: Leaderboard, failed: Mapping[tuple[str, float], frozen
     ]
     if any(failed.values()):
         out.append(f"{FAILED_ORACLE_MARK} the defender's own learned best responses all failed as oracles (none beat "
-                   "the fixed attacks against it), so its worst case rests on the fixed attacks and on learned "
+                   "the fixed attacks against it and uniform noise on its card), so its worst case rests on the fixed attacks and on learned "
                    "attackers trained against other defenders: a stronger attack may exist.")
     return out
 
