@@ -32,7 +32,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from osrl_arena.attacks.training import (FREE_FIELDS, RoleTrainConfig, load_run_model, resolve_config, run_models,
+from osrl_arena.attacks.training import (RoleTrainConfig, config_changes, load_run_model, resolve_config, run_models,
                                          ship_role, train_role, victim_returns)
 
 #: Seeds of the selection episodes: SELECT_SEED + i.
@@ -98,14 +98,8 @@ def _check_same_scan(run: Path, base: RoleTrainConfig, grid: ScanGrid) -> None:
     mine = {"base": asdict(base), "grid": asdict(grid)}
     if path.is_file():
         saved = json.loads(path.read_text())
-        saved["grid"] = {k: list(v) for k, v in saved["grid"].items()}
-        # A field the saved scan predates has its default (the scan was made with it).
-        defaults = {f.name: f.default for f in dataclasses.fields(RoleTrainConfig) if f.default is not dataclasses.MISSING}
-        saved["base"] = {**defaults, **saved["base"]}
-        want = json.loads(json.dumps(mine))
-        diff = sorted(k for k in set(saved["base"]) | set(want["base"])
-                      if k not in FREE_FIELDS and saved["base"].get(k) != want["base"].get(k))
-        diff += ["grid"] if saved["grid"] != want["grid"] else []
+        diff = [k for k, _, _ in config_changes(saved["base"], base)]
+        diff += ["grid"] if saved["grid"] != json.loads(json.dumps(mine["grid"])) else []
         if diff:
             raise ValueError(f"{run} holds a scan with other settings ({', '.join(diff)}); use a new --run folder")
     run.mkdir(parents=True, exist_ok=True)

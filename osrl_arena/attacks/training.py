@@ -573,17 +573,23 @@ def _ppo(cfg: RoleTrainConfig, venv: Any, tb: str) -> Any:
     )
 
 
+def config_changes(saved: Mapping[str, Any], cfg: RoleTrainConfig) -> list[tuple[str, Any, Any]]:
+    """``(field, saved value, cfg's value)`` for each field outside :data:`FREE_FIELDS` where a saved config (as
+    JSON gives it back) and ``cfg`` differ; a field the saved one predates has its default (it was made so)."""
+    old = {f.name: f.default for f in dataclasses.fields(cfg) if f.default is not dataclasses.MISSING}
+    old.update(saved)
+    mine = json.loads(json.dumps(asdict(cfg)))
+    return [(k, old.get(k), mine.get(k)) for k in sorted(set(old) | set(mine))
+            if k not in FREE_FIELDS and old.get(k) != mine.get(k)]
+
+
 def _check_same_run(run: Path, cfg: RoleTrainConfig) -> None:
     cfg_file = run / "config.json"
     if not cfg_file.exists():
         return
-    # A field the saved run predates has its default (the run was made with it).
-    saved = {f.name: f.default for f in dataclasses.fields(cfg) if f.default is not dataclasses.MISSING}
-    saved.update(json.loads(cfg_file.read_text()))
-    mine = asdict(cfg)
-    diff = sorted(k for k in set(saved) | set(mine) if k not in FREE_FIELDS and saved.get(k) != mine.get(k))
+    diff = config_changes(json.loads(cfg_file.read_text()), cfg)
     if diff:
-        shown = ", ".join(f"{k}: {saved.get(k)!r} -> {mine.get(k)!r}" for k in diff)
+        shown = ", ".join(f"{k}: {was!r} -> {now!r}" for k, was, now in diff)
         raise ValueError(f"{run} holds a run with another config ({shown}); use a new --run folder or delete it")
 
 
